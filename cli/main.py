@@ -1,0 +1,278 @@
+"""The ``csql`` command line: parse, call the library, print. Errors are one line."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from composable_sql.errors import CsqlError
+
+app = typer.Typer(
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    help="Maximum-entropy RL skills that can be stored, composed and transferred.",
+)
+out_console = Console()
+err_console = Console(stderr=True)
+
+
+def cli_errors(fn):
+    """Turn CsqlError (and any unexpected error) into `error: ...` and exit code 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (typer.Exit, typer.Abort, KeyboardInterrupt):
+            raise
+        except CsqlError as e:
+            err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
+        except Exception as e:  # noqa: BLE001 - the last line of defence: one line, not a trace
+            if os.environ.get("CSQL_DEBUG"):
+                raise
+            msg = str(e).splitlines()[0] if str(e) else ""
+            err_console.print(
+                f"[red]error:[/red] {type(e).__name__}: {msg} (set CSQL_DEBUG=1 for a traceback)",
+                highlight=False,
+                soft_wrap=True,
+            )
+            raise typer.Exit(1) from None
+
+    return wrapper
+
+
+def _threads(n: int) -> None:
+    if n < 0:
+        raise CsqlError(f"--threads must be >= 0 (got {n})")
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def _default_out(task: str, algo: str, seed: int) -> Path:
+    base = Path("runs") / f"{task.replace('/', '_')}-{algo}-seed{seed}"
+    out, i = base, 1
+    while out.exists():
+        i += 1
+        out = base.with_name(f"{base.name}-{i}")
+    return out
+
+
+def _load(path: Path, device: str = "cpu"):
+    from composable_sql.algos import resolve_device
+    from composable_sql.policy_io import load_policy
+
+    return load_policy(path, resolve_device(device))
+
+
+# --------------------------------------------------------------------------- train
+@app.command()
+@cli_errors
+def train(
+    task: Annotated[str, typer.Option(help="Task name (see `csql tasks`).")] = "multigoal",
+    algo: Annotated[str, typer.Option(help="Learner: sql | ddpg (discrete tasks: see `csql tasks`).")] = "sql",
+    steps: Annotated[int | None, typer.Option(help="Env steps (default: the task's suggestion).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    alpha: Annotated[float | None, typer.Option(help="Temperature (default: the task's).")] = None,
+    reward_scale: Annotated[float | None, typer.Option(help="Alias: alpha = 1 / reward_scale.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Policy folder to write (default: runs/<task>-<algo>-seed<S>).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out folder.")] = False,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Config override key=value (see `csql config`); repeatable.")] = None,
+    eval_every: Annotated[int | None, typer.Option(help="Env steps between evaluations.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per evaluation.")] = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="Write a resumable checkpoint here.")] = None,
+    checkpoint_every: Annotated[int, typer.Option(help="Env steps between checkpoints (0: at the end).")] = 0,
+    resume: Annotated[Path | None, typer.Option(help="Resume from this checkpoint (to --steps in total).")] = None,
+    threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+):
+    """Train a policy on a task and save it as a policy folder (card + safetensors)."""
+    from composable_sql.tasks import get_task, make_env
+
+    from composable_sql.algos import train_on_task
+    from composable_sql.cards import trained_card
+    from composable_sql.policy_io import save_policy
+    from composable_sql.progress import training_progress
+
+    _threads(threads)
+    spec = get_task(task)
+    if reward_scale is not None:
+        if alpha is not None:
+            raise CsqlError("give --alpha or --reward-scale, not both")
+        if not reward_scale > 0:
+            raise CsqlError(f"--reward-scale must be > 0 (got {reward_scale})")
+        alpha = 1.0 / reward_scale
+    if alpha is not None and not alpha > 0:
+        raise CsqlError(f"--alpha must be > 0 (got {alpha})")
+    if steps is not None and steps <= 0:
+        raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
+    for name, val in (("--eval-every", eval_every), ("--eval-episodes", eval_episodes), ("--checkpoint-every", checkpoint_every)):
+        if val is not None and val < 0:
+            raise CsqlError(f"{name} must be >= 0 (got {val})")
+    if resume is not None and not resume.is_file():
+        raise CsqlError(f"no checkpoint at {resume}")
+    if out is not None and out.exists() and not overwrite:
+        raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
+    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes), ("checkpoint_every", checkpoint_every)) if v}
+    target = out or _default_out(task, algo, seed)
+    n_steps = steps or spec.default_steps
+    if quiet:
+        result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, None, checkpoint, resume)
+    else:
+        with training_progress(n_steps, f"{algo} {task}") as bar:
+            result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, bar, checkpoint, resume)
+    command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    card = trained_card(spec, make_env(task), result, algo, command)
+    path = save_policy(target, result.policy, card, result.replay_states, overwrite=overwrite)
+    _print_metrics(result.result.final, f"{algo} on {task} after {result.result.steps} steps")
+    out_console.print(f"saved [bold]{path}[/bold]")
+    out_console.print(f"evaluate: csql eval {path} --task {task}")
+    if task == "multigoal" or spec.action == "discrete":
+        out_console.print(f"plot:     csql plot {path} --task {task} -o {path}/plot.png")
+
+
+def _print_metrics(metrics: dict, title: str) -> None:
+    table = Table(title=title, show_header=True)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in metrics.items():
+        if isinstance(v, float):
+            v = f"{v:.4g}"
+        elif isinstance(v, dict):
+            v = ", ".join(f"{a}: {b}" for a, b in v.items())
+        table.add_row(k, str(v))
+    out_console.print(table)
+
+
+# --------------------------------------------------------------------------- eval
+@app.command("eval")
+@cli_errors
+def eval_cmd(
+    path: Annotated[Path, typer.Argument(help="Policy folder.")],
+    task: Annotated[str, typer.Option(help="Task to evaluate on.")] = "multigoal",
+    episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 100,
+    seed: Annotated[int, typer.Option(help="Evaluation seed.")] = 0,
+    deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout.")] = False,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+):
+    """Roll a saved policy out and print its metrics (a table, or JSON)."""
+    from composable_sql.tasks import get_task, make_env
+
+    from composable_sql.evaluation import rollout, summarize
+    from composable_sql.spaces import check_spaces
+
+    if episodes <= 0:
+        raise CsqlError(f"--episodes must be positive (got {episodes})")
+    spec = get_task(task)
+    policy, card = _load(path, device)
+    env = make_env(task)
+    check_spaces(card, env)
+    metrics = summarize(rollout(policy, env, episodes, seed, deterministic), spec.metrics)
+    metrics = {"task": task, "policy": str(path), **metrics}
+    if as_json:
+        typer.echo(json.dumps(metrics))
+    else:
+        _print_metrics(metrics, f"{path} on {task}")
+
+
+# --------------------------------------------------------------------------- plot
+@app.command()
+@cli_errors
+def plot(
+    path: Annotated[Path, typer.Argument(help="Policy folder.")],
+    task: Annotated[str, typer.Option(help="Task the policy was trained on.")] = "multigoal",
+    output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write.")] = Path("plot.png"),
+    seed: Annotated[int, typer.Option(help="Seed of the plotted rollouts.")] = 0,
+    episodes: Annotated[int, typer.Option(help="Trajectories to draw.")] = 100,
+):
+    """Draw a policy: multigoal trajectories + Q landscapes with sampler particles."""
+    from composable_sql.tasks import get_task, make_env
+
+    from composable_sql.spaces import check_spaces
+
+    spec = get_task(task)
+    if output.suffix.lower() != ".png":
+        raise CsqlError(f"-o must name a .png file (got {output})")
+    if episodes <= 0:
+        raise CsqlError(f"--episodes must be positive (got {episodes})")
+    policy, card = _load(path)
+    env = make_env(task)
+    check_spaces(card, env)
+    if task == "multigoal":
+        from composable_sql.plotting import plot_multigoal
+
+        plot_multigoal(policy, env, output, episodes=episodes, seed=seed)
+    else:
+        raise CsqlError(f"no plot is defined for task {spec.name!r} yet")
+    out_console.print(f"wrote {output}")
+
+
+# --------------------------------------------------------------------------- info
+@app.command()
+@cli_errors
+def tasks(as_json: Annotated[bool, typer.Option("--json")] = False):
+    """List the known tasks with their defaults."""
+    from composable_sql.tasks import get_task, task_names
+
+    rows = [get_task(n) for n in task_names()]
+    if as_json:
+        typer.echo(json.dumps([
+            {"name": s.name, "action": s.action, "horizon": s.horizon, "default_alpha": s.default_alpha,
+             "default_steps": s.default_steps, "reward_terms": list(s.reward_terms), "description": s.description}
+            for s in rows
+        ]))
+        return
+    table = Table("task", "actions", "horizon", "alpha", "steps", "description")
+    for s in rows:
+        table.add_row(s.name, s.action, str(s.horizon), f"{s.default_alpha:g}", str(s.default_steps), s.description)
+    out_console.print(table)
+
+
+@app.command()
+@cli_errors
+def config(
+    algo: Annotated[str, typer.Option(help="Algo whose config to show.")] = "sql",
+    task: Annotated[str | None, typer.Option(help="Show the values used on this task.")] = None,
+):
+    """Show every learner and loop setting with its default and meaning (for --set)."""
+    from dataclasses import asdict
+
+    from composable_sql.tasks import get_task
+
+    from composable_sql.algos import build_configs, get_algo
+    from composable_sql.config_docs import field_docs
+    from composable_sql.training import TrainConfig
+
+    algo_obj = get_algo(algo)
+    cfg, tcfg = algo_obj.config_cls(), TrainConfig()
+    if task is not None:
+        cfg, tcfg = build_configs(get_task(task), algo_obj)
+    for title, obj, cls in (("learner (--set key=value)", cfg, algo_obj.config_cls), ("loop", tcfg, TrainConfig)):
+        table = Table("field", "value", "meaning", title=f"{algo} {title}")
+        docs = field_docs(cls)
+        for k, v in asdict(obj).items():
+            if k != "extra":
+                table.add_row(k, str(v), docs.get(k, ""))
+        out_console.print(table)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

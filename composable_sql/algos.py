@@ -1,0 +1,158 @@
+"""Learning algorithms by name, and the one entry point that trains on a task.
+
+An ``Algo`` pairs a config dataclass with a ``train_fn``; ``train_on_task`` resolves
+defaults (task overrides, then user overrides), trains and returns the policy.
+Discrete learners (mazes) register themselves here the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from composable_sql.config_docs import apply_overrides
+from composable_sql.ddpg import DDPGConfig, DDPGLearner
+from composable_sql.errors import CsqlError
+from composable_sql.sql import SoftQLearner, SQLConfig
+from composable_sql.training import TrainConfig, TrainResult, train
+
+
+@dataclass
+class TrainOutput:
+    policy: torch.nn.Module
+    result: TrainResult
+    replay_states: np.ndarray | None
+    learner_config: object
+    train_config: TrainConfig
+
+
+TrainFn = Callable[..., TrainOutput]
+
+
+@dataclass(frozen=True)
+class Algo:
+    name: str
+    config_cls: type
+    action: str  # 'continuous' or 'discrete'
+    train_fn: TrainFn
+    description: str = ""
+
+
+ALGOS: dict[str, Algo] = {}
+
+
+def register_algo(algo: Algo) -> None:
+    ALGOS[algo.name] = algo
+
+
+def get_algo(name: str) -> Algo:
+    try:
+        return ALGOS[name]
+    except KeyError:
+        raise CsqlError(f"unknown algo {name!r}; choose one of {', '.join(sorted(ALGOS))}") from None
+
+
+def resolve_device(device: str) -> str:
+    """Validate a torch device string; CUDA requested without CUDA is a clear error."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise CsqlError(f"unknown device {device!r}; use cpu or cuda[:N]") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CsqlError("--device cuda requested but no CUDA device is available to torch")
+    if dev.type not in ("cpu", "cuda", "mps"):
+        raise CsqlError(f"unsupported device {device!r}; use cpu or cuda[:N]")
+    return str(dev)
+
+
+def _continuous_train(
+    learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta
+) -> TrainOutput:
+    env = env_fn()
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise CsqlError(f"task {spec.name!r} has discrete actions; use a discrete algo")
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    learner = learner_cls(obs_dim, act_dim, cfg, device, tcfg.seed)
+    result, replay = train(
+        learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
+        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
+    )
+    states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
+    return TrainOutput(learner.policy, result, states, cfg, tcfg)
+
+
+def _sql_train(*args, **kwargs) -> TrainOutput:
+    return _continuous_train(SoftQLearner, *args, **kwargs)
+
+
+def _ddpg_train(*args, **kwargs) -> TrainOutput:
+    return _continuous_train(DDPGLearner, *args, **kwargs)
+
+
+register_algo(Algo("sql", SQLConfig, "continuous", _sql_train, "soft Q-learning + amortized SVGD"))
+register_algo(Algo("ddpg", DDPGConfig, "continuous", _ddpg_train, "DDPG with OU noise (baseline)"))
+
+
+def build_configs(
+    spec,
+    algo: Algo,
+    steps: int | None = None,
+    seed: int = 0,
+    alpha: float | None = None,
+    overrides: list[str] | None = None,
+    train_overrides: dict | None = None,
+):
+    """Learner and loop configs: dataclass defaults < task overrides < user values."""
+    cfg = algo.config_cls()
+    fields = {f for f in asdict(cfg)}
+    task_vals = {k: v for k, v in spec.learner_overrides.items() if k in fields}
+    if "alpha" in fields:
+        task_vals.setdefault("alpha", spec.default_alpha)
+    cfg = apply_overrides(cfg, task_vals, overrides)
+    if alpha is not None:
+        if "alpha" not in fields:
+            raise CsqlError(f"algo {algo.name!r} has no alpha")
+        cfg = replace(cfg, alpha=alpha)
+    if "alpha" in fields and not cfg.alpha > 0:
+        raise CsqlError(f"alpha must be > 0 (got {cfg.alpha})")
+    tcfg = TrainConfig(steps=spec.default_steps if steps is None else steps, seed=seed)
+    tcfg = replace(tcfg, **{**spec.train_overrides, **(train_overrides or {})})
+    if tcfg.steps <= 0:
+        raise CsqlError(f"--steps must be a positive number of env steps (got {tcfg.steps})")
+    return cfg, tcfg
+
+
+def train_on_task(
+    task: str,
+    algo: str = "sql",
+    steps: int | None = None,
+    seed: int = 0,
+    alpha: float | None = None,
+    overrides: list[str] | None = None,
+    train_overrides: dict | None = None,
+    device: str = "cpu",
+    progress=None,
+    checkpoint=None,
+    resume=None,
+) -> TrainOutput:
+    """Train ``algo`` on the named task with its defaults; the library's main job."""
+    from composable_sql.tasks import get_task, make_env
+
+    spec, algo_obj = get_task(task), get_algo(algo)
+    if algo_obj.action != spec.action:
+        raise CsqlError(
+            f"algo {algo!r} is for {algo_obj.action} actions but task {task!r} has "
+            f"{spec.action} actions; choose one of "
+            f"{', '.join(sorted(a for a, o in ALGOS.items() if o.action == spec.action))}"
+        )
+    cfg, tcfg = build_configs(spec, algo_obj, steps, seed, alpha, overrides, train_overrides)
+    device = resolve_device(device)
+    meta = {"task": task, "algo": algo, "seed": seed, "config": asdict(cfg)}
+    return algo_obj.train_fn(
+        spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta
+    )

@@ -1,0 +1,127 @@
+"""EnergyPolicy: what acts and what is published (Q-function + amortized sampler).
+
+pi(a|s) = exp((Q(s, a) - V(s)) / alpha) is represented by Q; the sampler draws from it.
+The learner (``sql.SoftQLearner``, ``ddpg.DDPGLearner``) owns optimizers and replay.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from composable_sql.networks import QNetwork, Sampler
+from composable_sql.soft_value import (
+    sample_uniform_actions,
+    sampler_proposal,
+    soft_value_importance,
+    uniform_log_prob,
+)
+
+
+class EnergyPolicy(nn.Module):
+    """Soft Q-function Q(s, a) with an amortized sampler for pi ∝ exp(Q / alpha).
+
+    noise_scale multiplies the sampler's noise xi: 1 for soft Q-learning, 0 for a
+    deterministic actor (DDPG), which then always acts with xi = 0.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        alpha: float,
+        gamma: float,
+        noise_scale: float = 1.0,
+        sampler_hidden: Sequence[int] | None = None,
+    ):
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.hidden = tuple(hidden)
+        self.sampler_hidden = tuple(sampler_hidden or hidden)
+        self.alpha, self.gamma, self.noise_scale = float(alpha), float(gamma), float(noise_scale)
+        self.q = QNetwork(obs_dim, act_dim, self.hidden)
+        self.sampler = Sampler(obs_dim, act_dim, self.sampler_hidden)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Q(s, a): obs [B, S], act [B, A] -> [B] or [B, K, A] -> [B, K]."""
+        return self.q(obs, act)
+
+    def noise(self, shape: tuple[int, ...], generator: torch.Generator | None) -> Tensor:
+        xi = torch.randn(*shape, self.act_dim, generator=generator, device=self.device)
+        return xi * self.noise_scale
+
+    def sample(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """n sampler particles per state: obs [B, S] -> [B, n, A]."""
+        return self.sampler(obs, self.noise((obs.shape[0], n), generator))
+
+    @torch.no_grad()
+    def act(
+        self, obs: np.ndarray, generator: torch.Generator | None = None, deterministic: bool = False
+    ) -> np.ndarray:
+        """One action per observation (numpy in, numpy out; [S] -> [A] or [B, S] -> [B, A]).
+
+        deterministic=True acts with xi = 0 (the sampler's "mode"-like output).
+        """
+        single = obs.ndim == 1
+        o = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32, device=self.device)
+        if deterministic:
+            xi = torch.zeros(o.shape[0], self.act_dim, device=self.device)
+        else:
+            xi = self.noise((o.shape[0],), generator)
+        a = self.sampler(o, xi).cpu().numpy()
+        return a[0] if single else a
+
+    def soft_value(
+        self,
+        obs: Tensor,
+        n: int = 64,
+        generator: torch.Generator | None = None,
+        proposal: str = "uniform",
+    ) -> Tensor:
+        """Importance-sampled V(s) = alpha log INT exp(Q/alpha) da, obs [B, S] -> [B]."""
+        actions, log_q = propose_actions(self, obs, n, generator, proposal)
+        return soft_value_importance(self.q_value(obs, actions), self.alpha, log_q)
+
+    def spec(self) -> dict:
+        """Everything needed to rebuild this module before loading its weights."""
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "hidden": list(self.hidden),
+            "sampler_hidden": list(self.sampler_hidden),
+            "alpha": self.alpha,
+            "gamma": self.gamma,
+            "noise_scale": self.noise_scale,
+        }
+
+
+def propose_actions(
+    policy: EnergyPolicy,
+    obs: Tensor,
+    n: int,
+    generator: torch.Generator | None,
+    proposal: str,
+    n_fit: int = 32,
+) -> tuple[Tensor, Tensor | float]:
+    """Actions [B, n, A] and their log proposal density for the soft-value estimator.
+
+    proposal="uniform": uniform on [-1, 1]^A (log q = -A log 2, the reference choice);
+    proposal="sampler": a tanh-Gaussian fitted to the sampler's own particles, mixed
+    with the uniform (see ``soft_value.sampler_proposal``).
+    """
+    if proposal == "uniform":
+        acts = sample_uniform_actions(obs.shape[0], n, policy.act_dim, generator, obs.device)
+        return acts, uniform_log_prob(policy.act_dim)
+    if proposal == "sampler":
+        with torch.no_grad():
+            particles = policy.sample(obs, n_fit, generator)
+        return sampler_proposal(particles, n, generator)
+    raise ValueError(f"unknown value proposal {proposal!r}; choose 'uniform' or 'sampler'")

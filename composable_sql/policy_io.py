@@ -1,0 +1,199 @@
+"""A policy as a folder: ``card.json`` + ``weights.safetensors`` (+ replay-state sample).
+
+The card (JSON) says what the policy is: schema version, kind, algo, task and reward
+terms, alpha, gamma, spaces, network spec, config, command, code version, seed,
+metrics and curve, parents, and the sha256 of each payload file. Loading never
+unpickles anything: safetensors and JSON only, and every hash is checked.
+Writes are atomic: a temp folder renamed into place.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from composable_sql import __version__
+from composable_sql.errors import CsqlError
+from composable_sql.policy import EnergyPolicy
+
+SCHEMA_VERSION = 1
+CARD_FILE = "card.json"
+WEIGHTS_FILE = "weights.safetensors"
+STATES_FILE = "replay_states.safetensors"
+
+# class name on the card -> builder(spec dict) -> module with .spec() and state_dict()
+POLICY_CLASSES: dict[str, Callable[[dict], torch.nn.Module]] = {
+    "EnergyPolicy": lambda spec: EnergyPolicy(**spec),
+}
+
+
+def register_policy_class(name: str, builder: Callable[[dict], torch.nn.Module]) -> None:
+    """Let another policy type (discrete, composed) be saved and loaded in this format."""
+    POLICY_CLASSES[name] = builder
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def code_version() -> dict:
+    """Library and system versions for the card (SB3's lesson)."""
+    commit = None
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {
+        "composable_sql": __version__,
+        "git_commit": commit,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def save_policy(
+    path: str | Path,
+    policy: torch.nn.Module,
+    card: dict,
+    replay_states: np.ndarray | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write the policy folder atomically; return its path.
+
+    ``card`` gets the schema version, policy class/spec, versions and file hashes
+    added. An existing folder is refused unless ``overwrite`` (then replaced whole,
+    never left half-written).
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise CsqlError(f"{path} already exists; choose another --out or pass --overwrite")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+        save_file(tensors, tmp / WEIGHTS_FILE)
+        files = {WEIGHTS_FILE: sha256_file(tmp / WEIGHTS_FILE)}
+        if replay_states is not None:
+            save_file({"obs": torch.as_tensor(replay_states).contiguous()}, tmp / STATES_FILE)
+            files[STATES_FILE] = sha256_file(tmp / STATES_FILE)
+        full = {
+            "schema_version": SCHEMA_VERSION,
+            **card,
+            "policy_class": type(policy).__name__,
+            "policy_spec": policy.spec(),
+            "code_version": code_version(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "files": files,
+        }
+        (tmp / CARD_FILE).write_text(json.dumps(full, indent=2, sort_keys=False, default=_json))
+        _fsync_dir(tmp)
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(path, old)
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def _json(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _fsync_dir(folder: Path) -> None:
+    for p in folder.iterdir():
+        with open(p, "rb") as f:
+            os.fsync(f.fileno())
+
+
+def read_card(path: str | Path) -> dict:
+    """The card of a policy folder, with a clear error when it is missing or malformed."""
+    path = Path(path)
+    if not path.is_dir():
+        raise CsqlError(f"no policy folder at {path}")
+    card_path = path / CARD_FILE
+    if not card_path.is_file():
+        raise CsqlError(f"{path} is not a policy folder: it has no {CARD_FILE}")
+    try:
+        card = json.loads(card_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CsqlError(f"{card_path} is not valid JSON ({e.msg if hasattr(e, 'msg') else e})") from None
+    if not isinstance(card, dict) or card.get("schema_version") != SCHEMA_VERSION:
+        got = card.get("schema_version") if isinstance(card, dict) else None
+        raise CsqlError(f"{card_path}: schema_version {got!r}, expected {SCHEMA_VERSION}")
+    return card
+
+
+def verify_policy(path: str | Path) -> dict:
+    """Check every payload hash on the card; return the card or raise naming the bad file."""
+    path = Path(path)
+    card = read_card(path)
+    files = card.get("files")
+    if not isinstance(files, dict) or WEIGHTS_FILE not in files:
+        raise CsqlError(f"{path / CARD_FILE} lists no {WEIGHTS_FILE}")
+    for name, digest in files.items():
+        f = path / name
+        if not f.is_file():
+            raise CsqlError(f"{path}: payload {name} is missing")
+        if sha256_file(f) != digest:
+            raise CsqlError(f"{path}: payload {name} is corrupt (sha256 does not match the card)")
+    return card
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module, dict]:
+    """Rebuild the policy from its card and weights, after verifying hashes."""
+    path = Path(path)
+    card = verify_policy(path)
+    builder = POLICY_CLASSES.get(card.get("policy_class", ""))
+    if builder is None:
+        raise CsqlError(f"{path}: unknown policy class {card.get('policy_class')!r}")
+    try:
+        policy = builder(dict(card["policy_spec"]))
+        tensors = load_file(path / WEIGHTS_FILE)
+        policy.load_state_dict(tensors, strict=True)
+    except (SafetensorError, RuntimeError, KeyError, TypeError) as e:
+        raise CsqlError(f"{path}: weights do not match the card ({str(e).splitlines()[0]})") from None
+    return policy.to(device).eval(), card
+
+
+def load_replay_states(path: str | Path) -> np.ndarray | None:
+    """The bounded replay-state sample stored with a policy, or None."""
+    path = Path(path)
+    if not (path / STATES_FILE).is_file():
+        return None
+    return load_file(path / STATES_FILE)["obs"].numpy()

@@ -1,0 +1,71 @@
+"""Replay buffer of transitions with terminated and truncated kept apart."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+class ReplayBuffer:
+    """Fixed-capacity ring buffer of (s, a, r, s', terminated, truncated), float32 numpy.
+
+    ``terminated`` (a true end: no bootstrap) and ``truncated`` (a time limit: bootstrap
+    as usual) are stored separately; the soft Bellman target uses only ``terminated``.
+    """
+
+    FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "truncated")
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, discrete: bool = False):
+        if capacity <= 0:
+            raise ValueError("replay capacity must be positive")
+        self.capacity = capacity
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.int64 if discrete else np.float32)
+        self.rew = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, np.float32)
+        self.truncated = np.zeros(capacity, np.float32)
+        self.ptr = 0
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs, act, rew: float, next_obs, terminated: bool, truncated: bool) -> None:
+        i = self.ptr
+        self.obs[i] = obs
+        self.act[i] = act
+        self.rew[i] = rew
+        self.next_obs[i] = next_obs
+        self.terminated[i] = float(terminated)
+        self.truncated[i] = float(truncated)
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator, device: torch.device) -> dict[str, Tensor]:
+        """A uniform minibatch as float tensors on ``device`` (indices from ``rng``)."""
+        idx = rng.integers(0, self.size, size=batch)
+        return {f: torch.as_tensor(getattr(self, f)[idx], device=device) for f in self.FIELDS}
+
+    def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Up to n distinct stored states, for the policy's bounded replay-state sample."""
+        n = min(n, self.size)
+        return self.obs[rng.choice(self.size, size=n, replace=False)].copy()
+
+    def state_dict(self) -> dict:
+        """Plain tensors and ints (loadable with ``torch.load(weights_only=True)``)."""
+        out: dict = {"ptr": self.ptr, "size": self.size, "capacity": self.capacity}
+        for f in self.FIELDS:
+            out[f] = torch.from_numpy(getattr(self, f)[: self.size].copy())
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["capacity"] != self.capacity:
+            raise ValueError(
+                f"checkpoint replay capacity {state['capacity']} != configured {self.capacity}"
+            )
+        self.ptr, self.size = int(state["ptr"]), int(state["size"])
+        for f in self.FIELDS:
+            getattr(self, f)[: self.size] = state[f].numpy()

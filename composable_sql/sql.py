@@ -1,0 +1,178 @@
+"""Soft Q-learning with an amortized SVGD sampler (Haarnoja et al. 2017; DESIGN §2).
+
+One update = a Q step (soft Bellman target from a target network) + a sampler step
+(amortized SVGD toward pi ∝ exp(Q / alpha)). Defaults are the reference values of
+softqlearning ``examples/mujoco_all_sql.py``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from composable_sql.policy import EnergyPolicy, propose_actions
+from composable_sql.soft_value import soft_bellman_target, soft_value_importance
+from composable_sql.svgd import split_particles, svgd_direction, svgd_surrogate_loss
+from composable_sql.temperature import FixedAlpha
+
+
+@dataclass
+class SQLConfig:
+    """Hyperparameters of soft Q-learning; every field is a ``--set key=value`` on the CLI."""
+
+    alpha: float = 1.0
+    """Temperature (reward units); the reference's reward_scale is 1/alpha."""
+    gamma: float = 0.99
+    """Discount factor."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer sizes of the Q network and of the sampler (ReLU MLPs)."""
+    qf_lr: float = 3e-4
+    """Adam learning rate of the Q network."""
+    sampler_lr: float = 3e-4
+    """Adam learning rate of the sampler."""
+    batch_size: int = 128
+    """Transitions per gradient step."""
+    replay_size: int = 1_000_000
+    """Replay buffer capacity (transitions)."""
+    value_particles: int = 16
+    """M: actions per next state in the importance-sampled soft value of the TD target."""
+    value_proposal: str = "uniform"
+    """Proposal of the TD-target soft value: 'uniform' (reference) or 'sampler'."""
+    kernel_particles: int = 16
+    """K: sampler particles per state in the SVGD step (fixed + updated)."""
+    kernel_update_ratio: float = 0.5
+    """Fraction of the K particles that are updated; the rest are the fixed set."""
+    bandwidth_floor: float = 1e-3
+    """Lower bound of the RBF bandwidth h."""
+    squash_correction: bool = True
+    """Add sum_d log(1 - a_d^2) to log p in SVGD, as the reference does."""
+    target_update_interval: int = 1000
+    """Gradient steps between target-network updates."""
+    target_tau: float = 1.0
+    """Target update: 1.0 = hard copy (reference); < 1 = Polyak averaging with this rate."""
+    grad_clip: float = 0.0
+    """Clip Q and sampler gradient norms to this value (0 = no clipping)."""
+
+    extra: dict = field(default_factory=dict, repr=False)
+    """Unused by the learner; free-form notes carried into the card."""
+
+
+class SoftQLearner:
+    """The update rule: owns the policy (Q + sampler), the target Q and the optimizers."""
+
+    algo = "sql"
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SQLConfig, device: str, seed: int):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        torch.manual_seed(seed)  # parameter initialisation only
+        self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma).to(
+            self.device
+        )
+        self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
+        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr)
+        self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr)
+        self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
+        self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
+        self.alpha_schedule = FixedAlpha(cfg.alpha)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return self.policy.alpha
+
+    def act(self, obs, deterministic: bool = False):
+        return self.policy.act(obs, self.act_gen, deterministic)
+
+    # -- Q step ---------------------------------------------------------------
+    def td_target(self, batch: dict[str, Tensor]) -> Tensor:
+        """y = r + gamma (1 - term) V_target(s'), V by importance sampling over M actions."""
+        cfg, pol = self.cfg, self.policy
+        with torch.no_grad():
+            acts, log_q = propose_actions(
+                pol, batch["next_obs"], cfg.value_particles, self.gen, cfg.value_proposal
+            )
+            q_next = self.q_target(batch["next_obs"], acts)  # [B, M]
+            v_next = soft_value_importance(q_next, self.alpha, log_q)  # [B]
+            return soft_bellman_target(batch["rew"], batch["terminated"], v_next, cfg.gamma)
+
+    def q_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """0.5 (Q(s, a) - y)^2, mean over the batch. Returns (loss, Q(s, a))."""
+        y = self.td_target(batch)
+        q = self.policy.q(batch["obs"], batch["act"])
+        assert q.shape == y.shape, (q.shape, y.shape)
+        return 0.5 * (q - y).pow(2).mean(), q
+
+    # -- sampler step -----------------------------------------------------------
+    def sampler_loss(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Amortized SVGD surrogate on K particles per state. Returns (loss, direction)."""
+        cfg, pol = self.cfg, self.policy
+        particles = pol.sample(obs, cfg.kernel_particles, self.gen)  # [B, K, A]
+        fixed, updated = split_particles(particles, cfg.kernel_update_ratio)
+        fixed = fixed.detach().requires_grad_(True)
+        # log p(a) = Q(s, a) / alpha (+ tanh log-Jacobian, reference choice)
+        log_p = pol.q(obs, fixed) / self.alpha
+        if cfg.squash_correction:
+            log_p = log_p + torch.log1p(-fixed.pow(2) + 1e-6).sum(-1)
+        (grad_log_p,) = torch.autograd.grad(log_p.sum(), fixed)
+        direction = svgd_direction(fixed.detach(), grad_log_p, updated.detach(), cfg.bandwidth_floor)
+        assert direction.shape == updated.shape
+        return svgd_surrogate_loss(direction, updated), direction
+
+    def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
+        """One Q step and one sampler step; periodic target update."""
+        cfg = self.cfg
+        self.policy.alpha = self.alpha_schedule(self.updates)
+        q_loss, q = self.q_loss(batch)
+        self.q_opt.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self._clip(self.policy.q)
+        self.q_opt.step()
+
+        s_loss, _ = self.sampler_loss(batch["obs"])
+        self.s_opt.zero_grad(set_to_none=True)
+        s_loss.backward()
+        self._clip(self.policy.sampler)
+        self.s_opt.step()
+
+        self.updates += 1
+        if self.updates % cfg.target_update_interval == 0:
+            self.update_target()
+        return {"q_loss": q_loss.detach(), "q_mean": q.detach().mean()}
+
+    def _clip(self, module: torch.nn.Module) -> None:
+        if self.cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(module.parameters(), self.cfg.grad_clip)
+
+    def update_target(self) -> None:
+        """Hard copy (tau = 1) or Polyak: theta' <- tau theta + (1 - tau) theta'."""
+        tau = self.cfg.target_tau
+        with torch.no_grad():
+            for p_t, p in zip(self.q_target.parameters(), self.policy.q.parameters(), strict=True):
+                p_t.lerp_(p, tau)
+
+    # -- checkpoint -------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "policy": self.policy.state_dict(),
+            "q_target": self.q_target.state_dict(),
+            "q_opt": self.q_opt.state_dict(),
+            "s_opt": self.s_opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "act_gen": self.act_gen.get_state(),
+            "updates": self.updates,
+            "alpha": self.policy.alpha,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.q_opt.load_state_dict(state["q_opt"])
+        self.s_opt.load_state_dict(state["s_opt"])
+        self.gen.set_state(state["gen"])
+        self.act_gen.set_state(state["act_gen"])
+        self.updates = int(state["updates"])
+        self.policy.alpha = float(state["alpha"])

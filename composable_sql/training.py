@@ -1,0 +1,225 @@
+"""The training loop: collect, store, update, evaluate, checkpoint (reads top to bottom).
+
+Works for any learner with ``act(obs)``, ``update(batch)``, ``policy``, ``state_dict()``
+and ``load_state_dict()``. Checkpoints really resume: learner (networks, optimizers,
+generators), replay, loop counters, numpy RNG, and the current episode, which is
+re-simulated from its reset seed and the actions taken so far.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from composable_sql.errors import CsqlError
+from composable_sql.evaluation import rollout, summarize
+from composable_sql.replay import ReplayBuffer
+from composable_sql.seeding import TRAIN_EPISODES, episode_seed
+
+
+@dataclass
+class TrainConfig:
+    """Training-loop settings (the learner's hyperparameters live in its own config)."""
+
+    steps: int = 10_000
+    """Total environment steps."""
+    warmup_steps: int = 1000
+    """Steps with uniform-random actions before the learner acts."""
+    learning_starts: int = 1000
+    """Replay size at which gradient updates begin."""
+    updates_per_step: int = 1
+    """Gradient steps per environment step."""
+    eval_every: int = 2000
+    """Environment steps between evaluations (0: only at the end)."""
+    eval_episodes: int = 10
+    """Episodes per periodic evaluation."""
+    checkpoint_every: int = 0
+    """Environment steps between checkpoints (0: only at the end, if a path is set)."""
+    state_sample: int = 2000
+    """Replay states kept with the saved policy (for fitting composed samplers)."""
+    seed: int = 0
+    """Seeds networks, noise, replay sampling and episode resets."""
+
+
+@dataclass
+class TrainResult:
+    curve: list[dict] = field(default_factory=list)
+    """One row per evaluation: step, wall_s, train_wall_s and the evaluation metrics."""
+    episodes: list[dict] = field(default_factory=list)
+    """One row per training episode: step, return, length, success (and final info goal)."""
+    final: dict = field(default_factory=dict)
+    steps: int = 0
+    wall_s: float = 0.0
+
+
+ProgressFn = Callable[[int, dict], None]
+
+
+def train(
+    learner,
+    env_fn: Callable[[], gym.Env],
+    cfg: TrainConfig,
+    replay_size: int,
+    batch_size: int,
+    metrics_fn=None,
+    checkpoint: str | Path | None = None,
+    resume: str | Path | None = None,
+    progress: ProgressFn | None = None,
+    meta: dict | None = None,
+) -> tuple[TrainResult, ReplayBuffer]:
+    """Train ``learner`` for ``cfg.steps`` env steps in total (a resumed run continues)."""
+    env, eval_env = env_fn(), env_fn()
+    obs_dim = int(np.prod(env.observation_space.shape)) if env.observation_space.shape else 1
+    discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    act_dim = 1 if discrete else int(np.prod(env.action_space.shape))
+    replay = ReplayBuffer(obs_dim, act_dim, replay_size, discrete)  # np.zeros: pages on touch
+    rng = np.random.default_rng(cfg.seed)  # warm-up actions and replay sampling
+    env.action_space.seed(cfg.seed)
+    device = getattr(learner, "device", torch.device("cpu"))
+
+    result = TrainResult()
+    t, episode, ep_ret, ep_len, ep_actions = 0, 0, 0.0, 0, []
+    wall_offset, eval_time = 0.0, 0.0
+    if resume is not None:
+        state = _load_checkpoint(resume, meta)
+        learner.load_state_dict(state["learner"])
+        replay.load_state_dict(state["replay"])
+        rng.bit_generator.state = json.loads(state["rng"])
+        loop = json.loads(state["loop"])
+        t, episode, ep_ret, ep_len = loop["t"], loop["episode"], loop["ep_ret"], loop["ep_len"]
+        wall_offset, eval_time = loop["wall_s"], loop["eval_s"]
+        result.curve, result.episodes = loop["curve"], loop["episodes"]
+        ep_actions = list(state["ep_actions"].numpy())
+        if t > cfg.steps:
+            raise CsqlError(f"checkpoint is at step {t}, beyond the requested {cfg.steps} steps")
+    obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
+    for a in ep_actions:  # re-simulate the interrupted episode to its current state
+        obs, *_ = env.step(a)
+    if not ep_actions and hasattr(learner, "episode_start"):
+        learner.episode_start()
+
+    recent = deque(result.episodes[-20:], maxlen=20)
+    start = time.perf_counter() - wall_offset
+    rate_t0, rate_clock = t, time.perf_counter()
+    while t < cfg.steps:
+        # 1. act: uniform random during warm-up, then the learner's policy
+        if t < cfg.warmup_steps:
+            action = env.action_space.sample() if discrete else rng.uniform(-1, 1, act_dim).astype(np.float32)
+        else:
+            action = learner.act(obs)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        # 2. store: terminated and truncated kept apart (a time limit is not an end)
+        replay.add(obs, action, reward, next_obs, terminated, truncated)
+        ep_ret, ep_len = ep_ret + float(reward), ep_len + 1
+        ep_actions.append(np.asarray(action))
+        t += 1
+        if terminated or truncated:
+            row = {
+                "step": t,
+                "return": ep_ret,
+                "length": ep_len,
+                "success": bool(info.get("success", info.get("is_success", False))),
+            }
+            if "goal" in info:
+                row["goal"] = int(info["goal"])
+            result.episodes.append(row)
+            recent.append(row)
+            episode, ep_ret, ep_len, ep_actions = episode + 1, 0.0, 0, []
+            obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
+            if hasattr(learner, "episode_start"):
+                learner.episode_start()
+        else:
+            obs = next_obs
+        # 3. learn: one (or updates_per_step) gradient step(s) per env step
+        if len(replay) >= cfg.learning_starts:
+            for _ in range(cfg.updates_per_step):
+                learner.update(replay.sample(batch_size, rng, device))
+        # 4. evaluate on a separate env with its own seeds
+        if (cfg.eval_every and t % cfg.eval_every == 0) or t == cfg.steps:
+            e0 = time.perf_counter()
+            ev = summarize(
+                rollout(learner.policy, eval_env, cfg.eval_episodes, cfg.seed + 7919), metrics_fn
+            )
+            eval_time += time.perf_counter() - e0
+            wall = time.perf_counter() - start
+            result.curve.append({"step": t, "wall_s": wall, "train_wall_s": wall - eval_time, **ev})
+        # 5. checkpoint
+        if checkpoint is not None and (
+            (cfg.checkpoint_every and t % cfg.checkpoint_every == 0) or t == cfg.steps
+        ):
+            loop = {
+                "t": t, "episode": episode, "ep_ret": ep_ret, "ep_len": ep_len,
+                "wall_s": time.perf_counter() - start, "eval_s": eval_time,
+                "curve": result.curve, "episodes": result.episodes,
+            }
+            _save_checkpoint(checkpoint, learner, replay, rng, loop, ep_actions, act_dim, meta)
+        if progress is not None and (t % 50 == 0 or t == cfg.steps):
+            now = time.perf_counter()
+            sps = (t - rate_t0) / max(now - rate_clock, 1e-9)
+            rate_t0, rate_clock = t, now
+            progress(t, _stats(recent, result.curve, sps))
+    result.steps, result.wall_s = t, time.perf_counter() - start
+    result.final = result.curve[-1] if result.curve else {}
+    return result, replay
+
+
+def _stats(recent, curve, sps: float) -> dict:
+    out = {"steps_per_s": sps}
+    if recent:
+        out["return"] = float(np.mean([r["return"] for r in recent]))
+        out["success"] = float(np.mean([r["success"] for r in recent]))
+    if curve:
+        out["eval_return"] = curve[-1]["mean_return"]
+    return out
+
+
+def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta) -> None:
+    """Plain tensors, numbers and JSON strings only: loadable with weights_only=True."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    acts = np.asarray(ep_actions).reshape(len(ep_actions), -1) if ep_actions else np.zeros((0, act_dim))
+    state = {
+        "format": "csql-checkpoint-1",
+        "meta": json.dumps(meta or {}, default=str, sort_keys=True),
+        "learner": learner.state_dict(),
+        "replay": replay.state_dict(),
+        "rng": json.dumps(rng.bit_generator.state),
+        "loop": json.dumps(loop, default=float),
+        "ep_actions": torch.from_numpy(acts.squeeze(-1) if act_dim == 1 and acts.dtype.kind == "i" else acts),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def _load_checkpoint(path, meta) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CsqlError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise CsqlError(f"{path} is not a readable csql checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != "csql-checkpoint-1":
+        raise CsqlError(f"{path} is not a csql checkpoint")
+    if meta is not None:
+        saved = json.loads(state["meta"])
+        want = json.loads(json.dumps(meta, default=str, sort_keys=True))
+        for key in sorted(set(saved) | set(want)):
+            if saved.get(key) != want.get(key):
+                raise CsqlError(
+                    f"checkpoint was made with {key}={saved.get(key)!r}, this run has {want.get(key)!r}"
+                )
+    return state
+
+
+def config_dict(cfg) -> dict:
+    return asdict(cfg)

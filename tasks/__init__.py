@@ -1,0 +1,20 @@
+"""Every task of the project, made by name; importing this registers ``csql/<name>``."""
+
+from composable_sql.tasks.multigoal import MultiGoalEnv, multigoal_metrics
+from composable_sql.tasks.registry import TaskSpec, get_task, make_env, register_task, task_names
+
+register_task(
+    TaskSpec(
+        name="multigoal",
+        factory=MultiGoalEnv,
+        horizon=30,
+        description="2-D point, four goals (Soft Q-Learning paper, Fig. 1)",
+        default_alpha=10.0,
+        default_steps=10_000,
+        reward_terms=("action_cost", "distance_cost", "goal_bonus"),
+        learner_overrides={"kernel_particles": 32},
+        metrics=multigoal_metrics,
+    )
+)
+
+__all__ = ["TaskSpec", "get_task", "make_env", "register_task", "task_names", "MultiGoalEnv"]

@@ -1,0 +1,72 @@
+"""Named tasks: every environment of the project is made by its name.
+
+A ``TaskSpec`` holds how to build the env and what the CLI needs to train on it with
+no other flag (horizon, default alpha, suggested steps, learner overrides), plus the
+reward terms it declares (for combined tasks) and its extra evaluation metrics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.wrappers import TimeLimit
+
+from composable_sql.errors import CsqlError
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    """Name used by the CLI and as gymnasium id ``csql/<name>``."""
+    factory: Callable[..., gym.Env]
+    """Builds the bare env (no time limit) from keyword arguments."""
+    horizon: int
+    """Episode length; the time limit truncates (never terminates) there."""
+    description: str = ""
+    action: str = "continuous"
+    """'continuous' (Box actions in [-1, 1]^D) or 'discrete'."""
+    default_alpha: float = 1.0
+    default_steps: int = 10_000
+    reward_terms: tuple[str, ...] = ()
+    """Names of the reward terms reported in ``info['reward_terms']``."""
+    learner_overrides: dict[str, Any] = field(default_factory=dict)
+    """Learner config values that differ from the defaults on this task."""
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    """Training-loop config values that differ from the defaults on this task."""
+    metrics: Callable[[list[dict]], dict] | None = None
+    """Extra evaluation metrics from the final ``info`` of each episode."""
+
+
+_TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(spec: TaskSpec) -> TaskSpec:
+    """Add a task to the registry and to gymnasium as ``csql/<name>``."""
+    _TASKS[spec.name] = spec
+    env_id = f"csql/{spec.name}"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point=spec.factory, max_episode_steps=spec.horizon)
+    return spec
+
+
+def task_names() -> list[str]:
+    return sorted(_TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    """The spec of a task, or a CsqlError that lists the known names."""
+    try:
+        return _TASKS[name]
+    except KeyError:
+        raise CsqlError(
+            f"unknown task {name!r}; known tasks: {', '.join(task_names())}"
+        ) from None
+
+
+def make_env(name: str, **kwargs: Any) -> gym.Env:
+    """The task's env with its time limit (truncated=True at the horizon)."""
+    spec = get_task(name)
+    return TimeLimit(spec.factory(**kwargs), max_episode_steps=spec.horizon)
