@@ -102,7 +102,7 @@ def train(
     """Train a policy on a task and save it as a policy folder (card + safetensors)."""
     from composable_sql.tasks import get_task, make_env
 
-    from composable_sql.algos import train_on_task
+    from composable_sql.algos import prepare, train_on_task
     from composable_sql.cards import trained_card
     from composable_sql.policy_io import save_policy
     from composable_sql.progress import training_progress
@@ -127,8 +127,9 @@ def train(
     if out is not None and out.exists() and not overwrite:
         raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
     loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes), ("checkpoint_every", checkpoint_every)) if v}
+    _, _, _, tcfg, _ = prepare(task, algo, steps, seed, alpha, set_, loop, device)  # fail before the bar
     target = out or _default_out(task, algo, seed)
-    n_steps = steps or spec.default_steps
+    n_steps = tcfg.steps
     if quiet:
         result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, None, checkpoint, resume)
     else:

@@ -127,6 +127,30 @@ def build_configs(
     return cfg, tcfg
 
 
+def prepare(
+    task: str,
+    algo: str = "sql",
+    steps: int | None = None,
+    seed: int = 0,
+    alpha: float | None = None,
+    overrides: list[str] | None = None,
+    train_overrides: dict | None = None,
+    device: str = "cpu",
+):
+    """Validate everything a training run needs; returns (spec, algo, cfg, tcfg, device)."""
+    from composable_sql.tasks import get_task
+
+    spec, algo_obj = get_task(task), get_algo(algo)
+    if algo_obj.action != spec.action:
+        raise CsqlError(
+            f"algo {algo!r} is for {algo_obj.action} actions but task {task!r} has "
+            f"{spec.action} actions; choose one of "
+            f"{', '.join(sorted(a for a, o in ALGOS.items() if o.action == spec.action))}"
+        )
+    cfg, tcfg = build_configs(spec, algo_obj, steps, seed, alpha, overrides, train_overrides)
+    return spec, algo_obj, cfg, tcfg, resolve_device(device)
+
+
 def train_on_task(
     task: str,
     algo: str = "sql",
@@ -141,17 +165,9 @@ def train_on_task(
     resume=None,
 ) -> TrainOutput:
     """Train ``algo`` on the named task with its defaults; the library's main job."""
-    from composable_sql.tasks import get_task, make_env
+    from composable_sql.tasks import make_env
 
-    spec, algo_obj = get_task(task), get_algo(algo)
-    if algo_obj.action != spec.action:
-        raise CsqlError(
-            f"algo {algo!r} is for {algo_obj.action} actions but task {task!r} has "
-            f"{spec.action} actions; choose one of "
-            f"{', '.join(sorted(a for a, o in ALGOS.items() if o.action == spec.action))}"
-        )
-    cfg, tcfg = build_configs(spec, algo_obj, steps, seed, alpha, overrides, train_overrides)
-    device = resolve_device(device)
+    spec, algo_obj, cfg, tcfg, device = prepare(task, algo, steps, seed, alpha, overrides, train_overrides, device)
     meta = {"task": task, "algo": algo, "seed": seed, "config": asdict(cfg)}
     return algo_obj.train_fn(
         spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
-from composable_sql.svgd import split_particles, svgd_direction, svgd_surrogate_loss
+from composable_sql.svgd import amortized_svgd_loss
 from composable_sql.temperature import FixedAlpha
 
 
@@ -111,16 +111,15 @@ class SoftQLearner:
         """Amortized SVGD surrogate on K particles per state. Returns (loss, direction)."""
         cfg, pol = self.cfg, self.policy
         particles = pol.sample(obs, cfg.kernel_particles, self.gen)  # [B, K, A]
-        fixed, updated = split_particles(particles, cfg.kernel_update_ratio)
-        fixed = fixed.detach().requires_grad_(True)
-        # log p(a) = Q(s, a) / alpha (+ tanh log-Jacobian, reference choice)
-        log_p = pol.q(obs, fixed) / self.alpha
-        if cfg.squash_correction:
-            log_p = log_p + torch.log1p(-fixed.pow(2) + 1e-6).sum(-1)
-        (grad_log_p,) = torch.autograd.grad(log_p.sum(), fixed)
-        direction = svgd_direction(fixed.detach(), grad_log_p, updated.detach(), cfg.bandwidth_floor)
-        assert direction.shape == updated.shape
-        return svgd_surrogate_loss(direction, updated), direction
+
+        def log_p(a: Tensor) -> Tensor:
+            # log p(a) = Q(s, a) / alpha (+ tanh log-Jacobian sum_d log(1 - a_d^2), reference choice)
+            out = pol.q(obs, a) / self.alpha
+            if cfg.squash_correction:
+                out = out + torch.log1p(-a.pow(2) + 1e-6).sum(-1)
+            return out
+
+        return amortized_svgd_loss(particles, log_p, cfg.kernel_update_ratio, cfg.bandwidth_floor)
 
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         """One Q step and one sampler step; periodic target update."""

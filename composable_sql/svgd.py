@@ -6,6 +6,7 @@ Shapes: B states, Kf fixed particles, Ku updated particles, D action dims.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -70,3 +71,24 @@ def split_particles(particles: Tensor, update_ratio: float) -> tuple[Tensor, Ten
     k = particles.shape[1]
     ku = min(max(1, int(round(k * update_ratio))), k - 1)
     return particles[:, : k - ku], particles[:, k - ku :]
+
+
+def amortized_svgd_loss(
+    particles: Tensor,
+    log_p: Callable[[Tensor], Tensor],
+    update_ratio: float = 0.5,
+    h_floor: float = 1e-3,
+) -> tuple[Tensor, Tensor]:
+    """The sampler's amortized SVGD step, as a loss (DESIGN §2).
+
+    particles: [B, K, D] = f_phi(xi; s), differentiable w.r.t. phi. log_p maps fixed
+    particles [B, Kf, D] to log p [B, Kf] (an unnormalised log density, e.g. Q/alpha).
+    The fixed set is detached and only supplies scores; the updated set carries the
+    gradient to phi. Returns (loss, direction [B, Ku, D]).
+    """
+    fixed, updated = split_particles(particles, update_ratio)
+    fixed = fixed.detach().requires_grad_(True)
+    (grad_log_p,) = torch.autograd.grad(log_p(fixed).sum(), fixed)
+    direction = svgd_direction(fixed.detach(), grad_log_p, updated.detach(), h_floor)
+    assert direction.shape == updated.shape, (direction.shape, updated.shape)
+    return svgd_surrogate_loss(direction, updated), direction

@@ -1,0 +1,13 @@
+import os
+
+import pytest
+import torch
+
+# Small, fixed thread count: tests are many tiny ops, and two test processes (or a
+# test and a benchmark) each spinning two OpenMP threads on two cores slow down a lot.
+torch.set_num_threads(int(os.environ.get("CSQL_TEST_THREADS", "1")))
+
+
+@pytest.fixture
+def tmp_policy_dir(tmp_path):
+    return tmp_path / "policy"

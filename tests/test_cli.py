@@ -1,0 +1,93 @@
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from composable_sql.cli.main import app
+from tests.helpers import TINY_SQL
+
+runner = CliRunner()
+TINY = [f"--set={s}" for s in TINY_SQL]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "mg"
+    res = runner.invoke(
+        app, ["train", "--task", "multigoal", "--steps", "120", "--seed", "0", "--out", str(out),
+              "--eval-every", "60", "--eval-episodes", "2", "--quiet", *TINY],
+    )
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_train_writes_a_policy_folder_with_card(trained):
+    card = json.loads((trained / "card.json").read_text())
+    assert card["task"] == "multigoal" and card["algo"] == "sql" and card["kind"] == "trained"
+    assert card["alpha"] == 10.0 and card["config"]["learner"]["hidden"] == [32, 32]
+    assert [row["step"] for row in card["curve"]] == [60, 120]
+
+
+def test_eval_json_has_the_promised_keys(trained):
+    res = runner.invoke(app, ["eval", str(trained), "--task", "multigoal", "--episodes", "5", "--json"])
+    assert res.exit_code == 0, res.output
+    m = json.loads(res.stdout)
+    for key in ("episodes", "mean_return", "success_rate", "goals_reached", "goal_counts"):
+        assert key in m
+    assert m["episodes"] == 5 and sum(m["goal_counts"].values()) <= 5
+
+
+def test_plot_writes_a_png(trained, tmp_path):
+    out = tmp_path / "fig.png"
+    res = runner.invoke(app, ["plot", str(trained), "--task", "multigoal", "-o", str(out), "--episodes", "5"])
+    assert res.exit_code == 0, res.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("cmd", [[], ["train"], ["eval"], ["plot"], ["tasks"], ["config"]])
+def test_help_works_for_every_command(cmd):
+    res = runner.invoke(app, [*cmd, "--help"])
+    assert res.exit_code == 0 and "Usage" in res.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "--task", "nope"], "unknown task 'nope'; known tasks:"),
+        (["train", "--steps", "-5"], "--steps must be a positive"),
+        (["train", "--alpha", "0"], "--alpha must be > 0"),
+        (["train", "--alpha", "-1"], "--alpha must be > 0"),
+        (["train", "--algo", "ppo"], "unknown algo 'ppo'"),
+        (["train", "--set", "bogus=1"], "--set bogus: unknown field"),
+        (["train", "--set", "batch_size=abc"], "expected int"),
+        (["train", "--device", "cuda:7"], "cuda"),
+        (["eval", "/no/such/policy"], "no policy folder at /no/such/policy"),
+        (["plot", "/no/such/policy"], "no policy folder"),
+        (["train", "--resume", "/no/such.pt"], "no checkpoint at /no/such.pt"),
+    ],
+)
+def test_bad_arguments_give_one_line_error_and_nonzero_exit(args, message):
+    res = runner.invoke(app, args)
+    assert res.exit_code != 0
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
+    assert message in lines[0]
+
+
+def test_eval_refuses_a_policy_of_other_spaces(trained, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(trained, bad)
+    card = json.loads((bad / "card.json").read_text())
+    card["observation_space"]["shape"] = [3]
+    (bad / "card.json").write_text(json.dumps(card))
+    res = runner.invoke(app, ["eval", str(bad), "--task", "multigoal"])
+    assert res.exit_code == 1 and "does not fit this task: observation space shape" in res.stderr
+
+
+def test_train_refuses_to_overwrite_an_existing_folder(trained):
+    before = (trained / "card.json").read_text()
+    res = runner.invoke(app, ["train", "--steps", "10", "--out", str(trained), *TINY])
+    assert res.exit_code == 1 and "already exists" in res.stderr
+    assert (trained / "card.json").read_text() == before

@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+import torch
+
+from composable_sql.algos import train_on_task
+from composable_sql.ddpg import DDPGConfig, DDPGLearner
+from composable_sql.replay import ReplayBuffer
+from composable_sql.sql import SoftQLearner
+from tests.helpers import TINY_SQL, tiny_sql_config
+
+
+def batch_of(obs_dim=2, act_dim=2, n=2):
+    return {
+        "obs": torch.zeros(n, obs_dim),
+        "act": torch.zeros(n, act_dim),
+        "rew": torch.ones(n),
+        "next_obs": torch.ones(n, obs_dim),
+        "terminated": torch.tensor([1.0, 0.0]),
+        "truncated": torch.tensor([0.0, 1.0]),
+    }
+
+
+def test_terminated_stops_bootstrapping_truncated_does_not():
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=0.9), "cpu", 0)
+    b = batch_of()
+    y = learner.td_target(b)
+    assert y[0].item() == pytest.approx(1.0)  # terminated: y = r
+    # truncated: y = r + gamma V(s'), with V(s') from the same estimator and noise stream
+    learner.gen.manual_seed(123)
+    y2 = learner.td_target(b)
+    learner.gen.manual_seed(123)
+    y_boot = learner.td_target({**b, "terminated": torch.zeros(2)})
+    assert y2[1].item() == pytest.approx(y_boot[1].item())
+    assert abs(y_boot[1].item() - 1.0) > 1e-3  # it did bootstrap
+
+
+def test_ddpg_target_masks_termination_too():
+    learner = DDPGLearner(2, 2, DDPGConfig(hidden=(16, 16)), "cpu", 0)
+    with torch.no_grad():
+        for p in learner.q_target.parameters():
+            p.fill_(0.1)
+    learner.update(batch_of())  # runs; now check the rule directly on the target critic
+    b = batch_of()
+    from composable_sql.soft_value import soft_bellman_target
+
+    q_next = learner.q_target(b["next_obs"], learner._mu(learner.actor_target, b["next_obs"]))
+    y = soft_bellman_target(b["rew"], b["terminated"], q_next, 0.99)
+    assert y[0].item() == pytest.approx(1.0) and y[1].item() != pytest.approx(1.0)
+
+
+def test_replay_keeps_terminated_and_truncated_apart_and_round_trips():
+    buf = ReplayBuffer(2, 1, capacity=4)
+    for i in range(6):
+        buf.add([i, i], [0.1 * i], float(i), [i + 1, i + 1], terminated=(i == 4), truncated=(i == 5))
+    assert len(buf) == 4 and buf.ptr == 2
+    assert buf.terminated.tolist() == [1.0, 0.0, 0.0, 0.0]  # slot 0 holds i=4
+    assert buf.truncated.tolist() == [0.0, 1.0, 0.0, 0.0]  # slot 1 holds i=5
+    other = ReplayBuffer(2, 1, capacity=4)
+    other.load_state_dict(buf.state_dict())
+    for f in ReplayBuffer.FIELDS:
+        np.testing.assert_array_equal(getattr(other, f), getattr(buf, f))
+
+
+def params(policy):
+    return torch.cat([p.detach().flatten() for p in policy.parameters()])
+
+
+LOOP = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
+
+
+@pytest.mark.parametrize("algo", ["sql", "ddpg"])
+def test_same_seed_gives_identical_parameters(algo):
+    sets = TINY_SQL if algo == "sql" else ["hidden=32,32", "batch_size=32"]
+    a = train_on_task("multigoal", algo, steps=200, seed=3, overrides=sets, train_overrides=LOOP)
+    b = train_on_task("multigoal", algo, steps=200, seed=3, overrides=sets, train_overrides=LOOP)
+    c = train_on_task("multigoal", algo, steps=200, seed=4, overrides=sets, train_overrides=LOOP)
+    assert torch.equal(params(a.policy), params(b.policy))
+    assert not torch.equal(params(a.policy), params(c.policy))
+
+
+@pytest.mark.parametrize("algo", ["sql", "ddpg"])
+def test_train_then_resume_equals_one_long_run(algo, tmp_path):
+    sets = TINY_SQL if algo == "sql" else ["hidden=32,32", "batch_size=32"]
+    full = train_on_task("multigoal", algo, steps=260, seed=1, overrides=sets, train_overrides=LOOP)
+    ck = tmp_path / "ck.pt"
+    # 130 steps is mid-episode (horizon 30), so the resume must rebuild the episode state
+    train_on_task("multigoal", algo, steps=130, seed=1, overrides=sets, train_overrides=LOOP, checkpoint=ck)
+    resumed = train_on_task("multigoal", algo, steps=260, seed=1, overrides=sets, train_overrides=LOOP, resume=ck)
+    assert torch.equal(params(full.policy), params(resumed.policy))
+    assert full.result.episodes == resumed.result.episodes
+
+
+def test_resume_refuses_a_checkpoint_of_another_config(tmp_path):
+    from composable_sql.errors import CsqlError
+
+    ck = tmp_path / "ck.pt"
+    train_on_task("multigoal", "sql", steps=60, seed=1, overrides=TINY_SQL, train_overrides=LOOP, checkpoint=ck)
+    with pytest.raises(CsqlError, match="checkpoint was made with"):
+        train_on_task("multigoal", "sql", steps=80, seed=2, overrides=TINY_SQL, train_overrides=LOOP, resume=ck)

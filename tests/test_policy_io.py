@@ -1,0 +1,81 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from composable_sql.errors import CsqlError
+from composable_sql.policy import EnergyPolicy
+from composable_sql.policy_io import (
+    CARD_FILE,
+    STATES_FILE,
+    WEIGHTS_FILE,
+    load_policy,
+    load_replay_states,
+    save_policy,
+    verify_policy,
+)
+
+
+def make_policy(seed=0):
+    torch.manual_seed(seed)
+    return EnergyPolicy(3, 2, (16, 16), alpha=0.5, gamma=0.95)
+
+
+def test_save_load_gives_identical_actions_for_the_same_noise(tmp_path):
+    pol = make_policy()
+    states = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
+    path = save_policy(tmp_path / "p", pol, {"kind": "trained", "task": "x"}, replay_states=states)
+    loaded, card = load_policy(path)
+    obs = np.random.default_rng(1).normal(size=(5, 3)).astype(np.float32)
+    a1 = pol.act(obs, torch.Generator().manual_seed(7))
+    a2 = loaded.act(obs, torch.Generator().manual_seed(7))
+    np.testing.assert_array_equal(a1, a2)
+    assert card["kind"] == "trained" and card["policy_spec"]["alpha"] == 0.5
+    assert set(card["files"]) == {WEIGHTS_FILE, STATES_FILE}
+    np.testing.assert_array_equal(load_replay_states(path), states)
+
+
+def test_flipped_byte_in_weights_is_caught_by_verify_and_load(tmp_path):
+    path = save_policy(tmp_path / "p", make_policy(), {"kind": "trained"})
+    w = path / WEIGHTS_FILE
+    data = bytearray(w.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    w.write_bytes(bytes(data))
+    with pytest.raises(CsqlError, match="corrupt"):
+        verify_policy(path)
+    with pytest.raises(CsqlError, match="corrupt"):
+        load_policy(path)
+
+
+def test_truncated_weights_and_broken_card_are_clear_errors(tmp_path):
+    path = save_policy(tmp_path / "p", make_policy(), {"kind": "trained"})
+    w = path / WEIGHTS_FILE
+    w.write_bytes(w.read_bytes()[:50])
+    with pytest.raises(CsqlError, match="corrupt"):
+        load_policy(path)
+    path2 = save_policy(tmp_path / "q", make_policy(), {"kind": "trained"})
+    (path2 / CARD_FILE).write_text("{not json")
+    with pytest.raises(CsqlError, match="not valid JSON"):
+        load_policy(path2)
+    with pytest.raises(CsqlError, match="no policy folder"):
+        load_policy(tmp_path / "missing")
+
+
+def test_weights_that_do_not_match_the_card_spec_are_refused(tmp_path):
+    path = save_policy(tmp_path / "p", make_policy(), {"kind": "trained"})
+    card = json.loads((path / CARD_FILE).read_text())
+    card["policy_spec"]["hidden"] = [8, 8]
+    (path / CARD_FILE).write_text(json.dumps(card))
+    with pytest.raises(CsqlError, match="do not match"):
+        load_policy(path)
+
+
+def test_existing_folder_is_not_overwritten_without_asking(tmp_path):
+    path = save_policy(tmp_path / "p", make_policy(0), {"kind": "trained", "tag": "first"})
+    with pytest.raises(CsqlError, match="already exists"):
+        save_policy(path, make_policy(1), {"kind": "trained", "tag": "second"})
+    assert json.loads((path / CARD_FILE).read_text())["tag"] == "first"
+    save_policy(path, make_policy(1), {"kind": "trained", "tag": "second"}, overwrite=True)
+    assert json.loads((path / CARD_FILE).read_text())["tag"] == "second"
+    assert [p.name for p in tmp_path.iterdir()] == ["p"]  # no temp folders left behind
