@@ -277,6 +277,10 @@ def test_importance_sampled_renyi_half_matches_one_dimensional_quadrature() -> N
         return -2.0 * (a[..., 0] - 0.3) ** 2 + 0.5 * torch.cos(7.0 * a[..., 0])
 
     grid = np.linspace(-1.0, 1.0, 200_001)
+
+    def trapezoid(y: np.ndarray) -> float:
+        return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(grid)))
+
     ref = []
     for s in range(3):
         obs1 = torch.full((1, 1), float(s))
@@ -284,8 +288,8 @@ def test_importance_sampled_renyi_half_matches_one_dimensional_quadrature() -> N
         lp1 = q1(obs1, a)[0].numpy() / alpha
         lp2 = q2(obs1, a)[0].numpy() / alpha
         p1, p2 = np.exp(lp1 - lp1.max()), np.exp(lp2 - lp2.max())
-        p1, p2 = p1 / np.trapz(p1, grid), p2 / np.trapz(p2, grid)
-        ref.append(-2.0 * np.log(np.trapz(np.sqrt(p1 * p2), grid)))
+        p1, p2 = p1 / trapezoid(p1), p2 / trapezoid(p2)
+        ref.append(-2.0 * math.log(trapezoid(np.sqrt(p1 * p2))))
     ref = torch.tensor(ref)
     obs = torch.arange(3).repeat_interleave(reps)[:, None].float()
     d_hat = renyi_half_importance(q1, q2, obs, alpha, 1, torch.Generator().manual_seed(1), n_samples=m).view(3, reps)

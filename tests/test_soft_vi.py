@@ -91,10 +91,10 @@ def test_hard_limit_matches_brute_force_over_deterministic_policies() -> None:
 
 
 def test_hard_limit_splits_ties_evenly() -> None:
-    P = np.ones((1, 3, 1))
-    R = np.array([[1.0, 1.0, 0.0]])
+    P = np.ones((1, 4, 1))
+    R = np.array([[1.0, 1.0, 1.0 - 1e-5, 0.0]])  # a near-tie far above solver precision is not a tie
     sol = soft_value_iteration(P, R, alpha=0.0, gamma=0.5)
-    np.testing.assert_allclose(sol.pi, [[0.5, 0.5, 0.0]])
+    np.testing.assert_allclose(sol.pi, [[0.5, 0.5, 0.0, 0.0]])
 
 
 def test_soft_q_approaches_hard_optimum_from_above_as_alpha_shrinks() -> None:
