@@ -87,10 +87,14 @@ def train(
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     alpha: Annotated[float | None, typer.Option(help="Temperature (default: the task's).")] = None,
     reward_scale: Annotated[float | None, typer.Option(help="Alias: alpha = 1 / reward_scale.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Policy folder to write (default: runs/<task>-<algo>-seed<S>).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Policy folder to write (default: runs/<task>-<algo>-seed<S>).")
+    ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out folder.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
-    set_: Annotated[list[str] | None, typer.Option("--set", help="Config override key=value (see `csql config`); repeatable.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Config override key=value (see `csql config`); repeatable.")
+    ] = None,
     eval_every: Annotated[int | None, typer.Option(help="Env steps between evaluations.")] = None,
     eval_episodes: Annotated[int | None, typer.Option(help="Episodes per evaluation.")] = None,
     checkpoint: Annotated[Path | None, typer.Option(help="Write a resumable checkpoint here.")] = None,
@@ -100,12 +104,11 @@ def train(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Train a policy on a task and save it as a policy folder (card + safetensors)."""
-    from composable_sql.tasks import get_task, make_env
-
     from composable_sql.algos import prepare, train_on_task
     from composable_sql.cards import trained_card
     from composable_sql.policy_io import save_policy
     from composable_sql.progress import training_progress
+    from composable_sql.tasks import get_task, make_env
 
     _threads(threads)
     spec = get_task(task)
@@ -119,14 +122,15 @@ def train(
         raise CsqlError(f"--alpha must be > 0 (got {alpha})")
     if steps is not None and steps <= 0:
         raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
-    for name, val in (("--eval-every", eval_every), ("--eval-episodes", eval_episodes), ("--checkpoint-every", checkpoint_every)):
+    loop_opts = {"eval_every": eval_every, "eval_episodes": eval_episodes, "checkpoint_every": checkpoint_every}
+    for name, val in loop_opts.items():
         if val is not None and val < 0:
-            raise CsqlError(f"{name} must be >= 0 (got {val})")
+            raise CsqlError(f"--{name.replace('_', '-')} must be >= 0 (got {val})")
     if resume is not None and not resume.is_file():
         raise CsqlError(f"no checkpoint at {resume}")
     if out is not None and out.exists() and not overwrite:
         raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
-    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes), ("checkpoint_every", checkpoint_every)) if v}
+    loop = {k: v for k, v in loop_opts.items() if v}
     _, _, _, tcfg, _ = prepare(task, algo, steps, seed, alpha, set_, loop, device)  # fail before the bar
     target = out or _default_out(task, algo, seed)
     n_steps = tcfg.steps
@@ -171,10 +175,9 @@ def eval_cmd(
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
 ):
     """Roll a saved policy out and print its metrics (a table, or JSON)."""
-    from composable_sql.tasks import get_task, make_env
-
     from composable_sql.evaluation import rollout, summarize
     from composable_sql.spaces import check_spaces
+    from composable_sql.tasks import get_task, make_env
 
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
@@ -201,9 +204,8 @@ def plot(
     episodes: Annotated[int, typer.Option(help="Trajectories to draw.")] = 100,
 ):
     """Draw a policy: multigoal trajectories + Q landscapes with sampler particles."""
-    from composable_sql.tasks import get_task, make_env
-
     from composable_sql.spaces import check_spaces
+    from composable_sql.tasks import get_task, make_env
 
     spec = get_task(task)
     if output.suffix.lower() != ".png":
@@ -217,6 +219,10 @@ def plot(
         from composable_sql.plotting import plot_multigoal
 
         plot_multigoal(policy, env, output, episodes=episodes, seed=seed)
+    elif spec.action == "discrete":
+        from composable_sql.cli.discrete import plot_discrete
+
+        plot_discrete(policy, env, output, episodes=episodes, seed=seed)
     else:
         raise CsqlError(f"no plot is defined for task {spec.name!r} yet")
     out_console.print(f"wrote {output}")
@@ -252,10 +258,9 @@ def config(
     """Show every learner and loop setting with its default and meaning (for --set)."""
     from dataclasses import asdict
 
-    from composable_sql.tasks import get_task
-
     from composable_sql.algos import build_configs, get_algo
     from composable_sql.config_docs import field_docs
+    from composable_sql.tasks import get_task
     from composable_sql.training import TrainConfig
 
     algo_obj = get_algo(algo)
@@ -269,6 +274,11 @@ def config(
             if k != "extra":
                 table.add_row(k, str(v), docs.get(k, ""))
         out_console.print(table)
+
+
+from composable_sql.cli.discrete import register as _register_discrete  # noqa: E402
+
+_register_discrete(app)
 
 
 def main() -> None:

@@ -172,3 +172,4 @@ def train_on_task(
     return algo_obj.train_fn(
         spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta
     )
+from composable_sql import discrete_algos as _discrete  # noqa: E402,F401  (registers soft-q, q-learning, soft-dqn)

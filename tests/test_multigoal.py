@@ -34,10 +34,9 @@ def test_multigoal_reward_follows_reference_constants():
 def test_multigoal_horizon_truncates_and_does_not_terminate():
     env = make_env("multigoal")
     env.reset(seed=1)
-    for t in range(30):
-        _, _, term, trunc, _ = env.step(np.zeros(2))
-        assert not term
-    assert trunc and t == 29
+    flags = [env.step(np.zeros(2))[2:4] for _ in range(30)]
+    assert not any(term for term, _ in flags)
+    assert [trunc for _, trunc in flags] == [False] * 29 + [True]
 
 
 def test_multigoal_seeding_reproduces_starts():

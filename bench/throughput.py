@@ -1,0 +1,212 @@
+"""bench/throughput: gradient updates per second of SoftQLearner vs SB3 SAC (issue 2).
+
+Reference configuration: 2x128 ReLU MLPs, batch 128, 16 kernel particles (8 fixed /
+8 updated), 16 value particles, on Meta-World reach-v3 shapes (39-d observation, 4-d
+action; a random-dynamics stand-in env with those spaces, so simulator cost is not in
+the number). Measured in the same process, interleaved, on the same machine:
+
+- ``updates_per_s``: learner.update(replay.sample(128)) in a loop (SQL), and
+  ``model.train(gradient_steps=1, batch_size=128)`` in a loop (SB3 SAC, 2x128 actor
+  and twin critics, automatic entropy) -- the per-step work of each algorithm;
+- ``loop_steps_per_s``: the full training loop with one gradient step per env step
+  (csql's ``training.train`` vs SB3's ``model.learn``) on the stand-in env.
+
+    python bench/throughput.py --updates 1500 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from bench.common import RESULTS, command, machine, write_json  # noqa: E402
+
+OBS, ACT, HORIZON = 39, 4, 500
+
+
+class StandIn(gym.Env):
+    """Meta-World reach-v3 shapes (39-d obs in [-1,1], 4-d action) with random dynamics."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (OBS,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT,), np.float32)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, OBS).astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = self.np_random.uniform(-1, 1, OBS).astype(np.float32)
+        return obs, float(-np.sum(np.square(action))), False, self.t >= HORIZON, {"success": False}
+
+
+def sql_learner(compile_nets: bool):
+    from composable_sql.sql import SoftQLearner, SQLConfig
+
+    cfg = SQLConfig(alpha=0.1, hidden=(128, 128), batch_size=128, kernel_particles=16, value_particles=16)
+    learner = SoftQLearner(OBS, ACT, cfg, "cpu", 0)
+    if compile_nets:
+        for mod in (learner.policy.q, learner.policy.sampler, learner.q_target):
+            mod.forward = torch.compile(mod.forward, dynamic=False)
+    return learner, cfg
+
+
+def filled_replay(n: int = 5000):
+    from composable_sql.replay import ReplayBuffer
+
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(OBS, ACT, 100_000)
+    for _ in range(n):
+        buf.add(rng.uniform(-1, 1, OBS), rng.uniform(-1, 1, ACT), rng.normal(), rng.uniform(-1, 1, OBS), False, False)
+    return buf, rng
+
+
+def time_sql_updates(learner, cfg, n: int) -> float:
+    buf, rng = filled_replay()
+    dev = torch.device("cpu")
+    for _ in range(30):
+        learner.update(buf.sample(cfg.batch_size, rng, dev))
+    t = time.perf_counter()
+    for _ in range(n):
+        learner.update(buf.sample(cfg.batch_size, rng, dev))
+    return n / (time.perf_counter() - t)
+
+
+def sb3_model():
+    from stable_baselines3 import SAC
+
+    return SAC(
+        "MlpPolicy", StandIn(), policy_kwargs={"net_arch": [128, 128]}, batch_size=128,
+        learning_starts=1000, train_freq=1, gradient_steps=1, buffer_size=100_000, device="cpu", seed=0, verbose=0,
+    )
+
+
+def time_sb3_updates(n: int) -> float:
+    model = sb3_model()
+    model.learn(total_timesteps=1000)  # fills the buffer; learning_starts=1000 means no update yet
+    for _ in range(30):
+        model.train(gradient_steps=1, batch_size=128)
+    t = time.perf_counter()
+    for _ in range(n):
+        model.train(gradient_steps=1, batch_size=128)
+    return n / (time.perf_counter() - t)
+
+
+def time_sql_loop(n: int) -> float:
+    from composable_sql.training import TrainConfig, train
+
+    learner, cfg = sql_learner(False)
+    tcfg = TrainConfig(steps=1000 + n, warmup_steps=1000, learning_starts=1000, eval_every=0, eval_episodes=1)
+    t_fill = time.perf_counter()
+    train(learner, StandIn, TrainConfig(steps=1000, warmup_steps=1000, learning_starts=1001, eval_every=0,
+                                        eval_episodes=1), cfg.replay_size, cfg.batch_size)
+    fill = time.perf_counter() - t_fill
+    t = time.perf_counter()
+    train(learner, StandIn, tcfg, cfg.replay_size, cfg.batch_size)
+    return n / (time.perf_counter() - t - fill)
+
+
+def time_sb3_loop(n: int) -> float:
+    model = sb3_model()
+    t = time.perf_counter()
+    model.learn(total_timesteps=1000)
+    fill = time.perf_counter() - t
+    model2 = sb3_model()
+    t = time.perf_counter()
+    model2.learn(total_timesteps=1000 + n)
+    return n / (time.perf_counter() - t - fill)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--updates", type=int, default=1500)
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile'd networks")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    try:
+        import stable_baselines3  # noqa: F401
+
+        have_sb3 = True
+    except ImportError:
+        have_sb3 = False
+        print("stable-baselines3 not installed: pip install -e '.[bench]' to compare")
+
+    runs: dict[str, list[float]] = {"sql": [], "sql_compiled": [], "sb3_sac": [], "sql_loop": [], "sb3_sac_loop": []}
+    eager, cfg = sql_learner(False)
+    compiled = None
+    if args.compile:
+        t = time.perf_counter()
+        compiled, _ = sql_learner(True)
+        time_sql_updates(compiled, cfg, 10)
+        print(f"torch.compile warm-up {time.perf_counter() - t:.1f}s")
+    for rep in range(args.repeats):
+        runs["sql"].append(time_sql_updates(eager, cfg, args.updates))
+        if compiled is not None:
+            runs["sql_compiled"].append(time_sql_updates(compiled, cfg, args.updates))
+        if have_sb3:
+            runs["sb3_sac"].append(time_sb3_updates(args.updates))
+        runs["sql_loop"].append(time_sql_loop(args.updates // 2))
+        if have_sb3:
+            runs["sb3_sac_loop"].append(time_sb3_loop(args.updates // 2))
+        print(f"repeat {rep}: " + ", ".join(f"{k} {v[-1]:.0f}/s" for k, v in runs.items() if v))
+    best = {k: max(v) for k, v in runs.items() if v}
+    sql = max(best["sql"], best.get("sql_compiled", 0.0))
+    payload = {
+        "benchmark": "throughput",
+        "command": command(),
+        "machine": machine(),
+        "threads": args.threads,
+        "config": {"obs_dim": OBS, "act_dim": ACT, "hidden": [128, 128], "batch": 128, "kernel_particles": 16,
+                   "value_particles": 16, "sb3": "SAC MlpPolicy net_arch [128,128], twin critics, auto entropy"},
+        "sql_updates_per_s": round(sql, 1),
+        "sql_eager_updates_per_s": round(best["sql"], 1),
+        "sql_compiled_updates_per_s": round(best["sql_compiled"], 1) if "sql_compiled" in best else None,
+        "sb3_sac_updates_per_s": round(best["sb3_sac"], 1) if have_sb3 else None,
+        "ratio": round(sql / best["sb3_sac"], 3) if have_sb3 else None,
+        "sql_loop_steps_per_s": round(best["sql_loop"], 1),
+        "sb3_sac_loop_steps_per_s": round(best["sb3_sac_loop"], 1) if have_sb3 else None,
+        "loop_ratio": round(best["sql_loop"] / best["sb3_sac_loop"], 3) if have_sb3 else None,
+        "all_repeats": runs,
+    }
+    path = write_json("throughput", payload)
+    plot(payload, RESULTS / "throughput.png")
+    print(f"wrote {path}: SQL {payload['sql_updates_per_s']} updates/s, SB3 SAC {payload['sb3_sac_updates_per_s']}, "
+          f"ratio {payload['ratio']}")
+
+
+def plot(p: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names, vals = [], []
+    for label, key in (("SQL eager", "sql_eager_updates_per_s"), ("SQL compiled", "sql_compiled_updates_per_s"),
+                       ("SB3 SAC", "sb3_sac_updates_per_s"), ("SQL loop", "sql_loop_steps_per_s"),
+                       ("SB3 SAC loop", "sb3_sac_loop_steps_per_s")):
+        if p.get(key):
+            names.append(label)
+            vals.append(p[key])
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.barh(names, vals, color=["tab:blue" if "SQL" in n else "tab:orange" for n in names])
+    ax.set_xlabel("updates/s (loop: env steps/s at 1 update per step)")
+    ax.set_title(f"throughput, {p['machine']['cores']} cores, {p['threads']} torch threads")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+if __name__ == "__main__":
+    main()
