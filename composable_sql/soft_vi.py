@@ -122,7 +122,8 @@ def soft_value(q: np.ndarray, alpha: float) -> np.ndarray:
     m = q.max(axis=-1)
     if alpha == 0:
         return m
-    return m + alpha * np.log(np.exp((q - m[..., None]) / alpha).sum(axis=-1))
+    with np.errstate(over="ignore"):  # (Q - m) / alpha -> -inf for tiny alpha: exp gives the exact limit 0
+        return m + alpha * np.log(np.exp((q - m[..., None]) / alpha).sum(axis=-1))
 
 
 def greedy_policy(q: np.ndarray, atol: float = 0.0) -> np.ndarray:
@@ -145,7 +146,8 @@ def energy_policy(q: np.ndarray, alpha: float, atol: float = 0.0) -> np.ndarray:
     if alpha == 0:
         return greedy_policy(q, atol)
     q = np.asarray(q, dtype=np.float64)
-    pi = np.exp((q - soft_value(q, alpha)[..., None]) / alpha)
+    with np.errstate(over="ignore"):  # see soft_value
+        pi = np.exp((q - soft_value(q, alpha)[..., None]) / alpha)
     return pi / pi.sum(axis=-1, keepdims=True)  # renormalise away rounding only
 
 

@@ -104,9 +104,11 @@ def test_composition_gap_is_below_the_lemma1_step(seed: int, n: int, alpha: floa
     step = lemma1_step(qs, w, alpha)
     assert np.all(gap <= step + 1e-9 * (1 + np.abs(qs).max()))
     if alpha > 0:
-        pis = [energy_policy(q, alpha) for q in qs]
-        direct = -alpha * np.log(np.sum(np.prod([p**wi for p, wi in zip(pis, w, strict=True)], axis=0), axis=-1))
-        np.testing.assert_allclose(gap, direct, rtol=1e-7, atol=1e-9)
+        # -alpha log sum_a prod_i pi_i^{w_i}, in log space (pi_i underflows for small alpha), through torch
+        log_pis = [torch.log_softmax(torch.from_numpy(q) / alpha, dim=-1) for q in qs]
+        log_prod = sum(wi * lp for wi, lp in zip(w, log_pis, strict=True))
+        direct = -alpha * torch.logsumexp(log_prod, dim=-1).numpy()
+        np.testing.assert_allclose(gap, direct, rtol=1e-7, atol=1e-9 * (1 + np.abs(qs).max()))
     if w.sum() >= 1 or alpha == 0:
         assert np.all(gap >= -1e-9 * (1 + np.abs(qs).max()))
     if n == 2 and kind == "mean" and alpha > 0:  # the paper's case: g = (alpha / 2) D_1/2 exactly
