@@ -18,3 +18,4 @@ register_task(
 )
 
 __all__ = ["TaskSpec", "get_task", "make_env", "register_task", "task_names", "MultiGoalEnv"]
+from composable_sql.tasks import maze as _maze  # noqa: F401,E402  (registers the maze-* tasks)
