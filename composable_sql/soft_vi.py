@@ -21,6 +21,7 @@ Conventions (shared with :mod:`composable_sql.bounds`):
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,6 +160,23 @@ def soft_bellman_backup(P: np.ndarray, R: np.ndarray, q: np.ndarray, alpha: floa
     return R + gamma * (P @ soft_value(q, alpha))
 
 
+def expectation_operator(P: np.ndarray, max_density: float = 0.1) -> Callable[[np.ndarray], np.ndarray]:
+    """V [S] -> (P @ V) [S, A] = sum_s' P(s, a, s') V(s'), sparse when P is.
+
+    Grid worlds have a few successors per (s, a): if at most ``max_density`` of P's entries
+    are non-zero the product is a weighted bincount over the non-zeros (O(nnz) instead of
+    O(S^2 A) per backup); otherwise a dense matrix product. P: [S, A, S].
+    """
+    n_states, n_actions, _ = P.shape
+    flat = P.reshape(n_states * n_actions, n_states)
+    if np.count_nonzero(flat) > max_density * flat.size:
+        return lambda v: P @ v
+    rows, cols = np.nonzero(flat)
+    vals = flat[rows, cols]
+    size = n_states * n_actions
+    return lambda v: np.bincount(rows, weights=vals * v[cols], minlength=size).reshape(n_states, n_actions)
+
+
 # ----------------------------------------------------------------------------- solvers
 
 
@@ -181,24 +199,26 @@ def soft_value_iteration(
     point. If ``max_iter`` backups do not reach ``tol`` it warns with
     :class:`ConvergenceWarning` and returns the last iterate with its residual.
 
-    P: [S, A, S]; R: [S, A] reward units. pi is exp((Q - V) / alpha), or at
+    P: [S, A, S] (a P with at most 10% non-zeros, e.g. a grid world, is applied sparsely,
+    see :func:`expectation_operator`); R: [S, A] reward units. pi is exp((Q - V) / alpha), or at
     alpha == 0 the argmax with ties split, where entries within
     ``2 * tol / (1 - gamma)`` of the row max count as tied (the solver cannot
     resolve differences below that). Raises :class:`MDPError` on bad input.
     """
     P, R = validate_mdp(P, R, gamma, alpha)
     _validate_iteration(tol, max_iter)
+    expect = expectation_operator(P)
     q = R.copy()
     residual = np.inf
     iterations = 0
     for iterations in range(1, int(max_iter) + 1):  # noqa: B007 (used after the loop)
-        q_next = soft_bellman_backup(P, R, q, alpha, gamma)
+        q_next = R + gamma * expect(soft_value(q, alpha))  # the soft Bellman backup
         residual = float(np.max(np.abs(q_next - q)))
         if residual <= tol:
             break
         q = q_next
     else:  # not converged: report the residual of the iterate we return
-        residual = float(np.max(np.abs(soft_bellman_backup(P, R, q, alpha, gamma) - q)))
+        residual = float(np.max(np.abs(R + gamma * expect(soft_value(q, alpha)) - q)))
     if residual > tol:
         warnings.warn(
             f"soft_value_iteration: max_iter={max_iter} reached with residual {residual:.3g} > tol={tol:g}; "

@@ -141,6 +141,9 @@ def test_soft_bellman_residual_is_below_tolerance_on_random_mdps(args, alpha: fl
     residual = np.abs(reference_backup(P, R, sol.q, alpha, gamma) - sol.q).max()
     assert residual <= tol * (1 + 1e-6) + 1e-12 * np.abs(sol.q).max()
     assert sol.residual == pytest.approx(residual, rel=1e-6, abs=1e-12)
+    backup = soft_vi.soft_bellman_backup(P, R, sol.q, alpha, gamma)
+    scale = 1 + np.abs(sol.q).max()
+    np.testing.assert_allclose(backup, reference_backup(P, R, sol.q, alpha, gamma), atol=1e-12 * scale)
     np.testing.assert_allclose(sol.pi.sum(axis=1), 1.0, atol=1e-12)
     if alpha > 0:  # pi = exp((Q - V) / alpha), with V the soft value of Q
         np.testing.assert_allclose(sol.v, alpha * torch.logsumexp(torch.from_numpy(sol.q) / alpha, 1).numpy())
@@ -168,6 +171,23 @@ def test_policy_evaluation_satisfies_its_bellman_equation(args, gamma: float, al
     np.testing.assert_allclose(q, R + gamma * np.einsum("sat,t->sa", P, v), atol=1e-9 * (1 + np.abs(q).max()))
     # any policy is beaten by the optimum of the same objective
     assert np.all(q <= soft_value_iteration(P, R, alpha, gamma).q + 1e-7 * (1 + np.abs(q).max()))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(12, 40), st.sampled_from([0.0, 0.1, 1.0]))
+def test_sparse_transitions_give_the_same_solution(seed: int, n_states: int, alpha: float) -> None:
+    # A grid-world-like P (2 successors per (s, a)) takes the sparse path; check it against the dense product.
+    rng = np.random.default_rng(seed)
+    P = np.zeros((n_states, 3, n_states))
+    for k, p in enumerate([0.7, 0.3]):
+        nxt = (np.arange(n_states)[:, None] + rng.integers(-2, 3, size=(n_states, 3)) + k) % n_states
+        np.add.at(P, (np.arange(n_states)[:, None], np.arange(3)[None, :], nxt), p)
+    v = rng.normal(size=n_states)
+    np.testing.assert_allclose(soft_vi.expectation_operator(P)(v), P @ v, atol=1e-12)
+    np.testing.assert_allclose(soft_vi.expectation_operator(P, max_density=0.0)(v), P @ v, atol=1e-12)
+    R = rng.normal(size=(n_states, 3))
+    sol = soft_value_iteration(P, R, alpha, 0.9)
+    assert np.abs(reference_backup(P, R, sol.q, alpha, 0.9) - sol.q).max() <= 1e-10 + 1e-12 * np.abs(sol.q).max()
 
 
 def test_iterative_policy_evaluation_matches_direct_solve(monkeypatch: pytest.MonkeyPatch) -> None:
