@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy
 from composable_sql.soft_value import soft_bellman_target
 
@@ -73,8 +74,8 @@ class DDPGLearner:
         ).to(self.device)
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.policy.sampler).requires_grad_(False)
-        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr)
-        self.a_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.actor_lr)
+        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
+        self.a_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.actor_lr, fused=_fused(self.device))
         self.rng = np.random.default_rng(seed + 3)
         self.ou = OUNoise(act_dim, cfg.ou_theta, cfg.ou_sigma, self.rng)
         self.updates = 0

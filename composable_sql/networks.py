@@ -68,3 +68,8 @@ class Sampler(nn.Module):
 
     def forward(self, obs: Tensor, xi: Tensor) -> Tensor:
         return torch.tanh(self.net(obs, xi))
+
+
+def fused_adam_ok(device: torch.device) -> bool:
+    """Fused Adam (one kernel per step) exists for CPU and CUDA; ~3x faster step on CPU."""
+    return device.type in ("cpu", "cuda")

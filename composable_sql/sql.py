@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
 from composable_sql.svgd import amortized_svgd_loss
@@ -73,8 +74,8 @@ class SoftQLearner:
             self.device
         )
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
-        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr)
-        self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr)
+        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
+        self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
         self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
         self.alpha_schedule = FixedAlpha(cfg.alpha)
