@@ -71,10 +71,11 @@ def _default_out(task: str, algo: str, seed: int) -> Path:
 
 
 def _load(path: Path, device: str = "cpu"):
+    """A policy folder, a .pt export, or a registry ref (name or name@v, default registry)."""
     from composable_sql.algos import resolve_device
-    from composable_sql.policy_io import load_policy
+    from composable_sql.registry import load_any
 
-    return load_policy(path, resolve_device(device))
+    return load_any(path, None, resolve_device(device))
 
 
 # --------------------------------------------------------------------------- train
@@ -88,9 +89,13 @@ def train(
     alpha: Annotated[float | None, typer.Option(help="Temperature (default: the task's).")] = None,
     reward_scale: Annotated[float | None, typer.Option(help="Alias: alpha = 1 / reward_scale.")] = None,
     out: Annotated[
-        Path | None, typer.Option(help="Policy folder to write (default: runs/<task>-<algo>-seed<S>).")
+        Path | None, typer.Option(help="Write a plain policy folder here instead of a registry entry.")
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out folder.")] = False,
+    entry_name: Annotated[str | None, typer.Option("--name", help="Registry entry name (default: the task name).")] = None,
+    registry: Annotated[
+        Path | None, typer.Option(help="Registry root (default: $CSQL_REGISTRY, else the policies/ store).")
+    ] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Config override key=value (see `csql config`); repeatable.")
@@ -103,7 +108,7 @@ def train(
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
-    """Train a policy on a task and save it as a policy folder (card + safetensors)."""
+    """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
     from composable_sql.algos import prepare, train_on_task
     from composable_sql.cards import trained_card
     from composable_sql.policy_io import save_policy
@@ -130,9 +135,16 @@ def train(
         raise CsqlError(f"no checkpoint at {resume}")
     if out is not None and out.exists() and not overwrite:
         raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
+    reg = None
+    if out is None:
+        from composable_sql.registry import Registry, entry_name_for_task, validate_name
+
+        reg = Registry(registry)
+        entry_name = validate_name(entry_name) if entry_name else entry_name_for_task(task)
+    elif entry_name is not None or registry is not None:
+        raise CsqlError("--name and --registry make a registry entry; they do not apply with --out")
     loop = {k: v for k, v in loop_opts.items() if v}
     _, _, _, tcfg, _ = prepare(task, algo, steps, seed, alpha, set_, loop, device)  # fail before the bar
-    target = out or _default_out(task, algo, seed)
     n_steps = tcfg.steps
     if quiet:
         result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, None, checkpoint, resume)
@@ -141,12 +153,18 @@ def train(
             result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, bar, checkpoint, resume)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, make_env(task), result, algo, command)
-    path = save_policy(target, result.policy, card, result.replay_states, overwrite=overwrite)
+    if reg is None:
+        path = save_policy(out, result.policy, card, result.replay_states, overwrite=overwrite)
+        shown, png, saved = path, f"{path}/plot.png", str(path)
+    else:
+        entry = reg.save(entry_name, result.policy, card, result.replay_states)
+        path, png, saved = entry.path, "plot.png", f"{entry.ref} ({entry.path})"
+        shown = entry.ref if registry is None else path
     _print_metrics(result.result.final, f"{algo} on {task} after {result.result.steps} steps")
-    out_console.print(f"saved [bold]{path}[/bold]")
-    out_console.print(f"evaluate: csql eval {path} --task {task}")
+    out_console.print(f"saved [bold]{saved}[/bold]")
+    out_console.print(f"evaluate: csql eval {shown} --task {task}")
     if task == "multigoal" or spec.action == "discrete":
-        out_console.print(f"plot:     csql plot {path} --task {task} -o {path}/plot.png")
+        out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}")
 
 
 def _print_metrics(metrics: dict, title: str) -> None:
@@ -166,7 +184,7 @@ def _print_metrics(metrics: dict, title: str) -> None:
 @app.command("eval")
 @cli_errors
 def eval_cmd(
-    path: Annotated[Path, typer.Argument(help="Policy folder.")],
+    path: Annotated[Path, typer.Argument(help="Policy folder, .pt file, or registry entry (name or name@v).")],
     task: Annotated[str, typer.Option(help="Task to evaluate on.")] = "multigoal",
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 100,
     seed: Annotated[int, typer.Option(help="Evaluation seed.")] = 0,
@@ -197,7 +215,7 @@ def eval_cmd(
 @app.command()
 @cli_errors
 def plot(
-    path: Annotated[Path, typer.Argument(help="Policy folder.")],
+    path: Annotated[Path, typer.Argument(help="Policy folder, .pt file, or registry entry (name or name@v).")],
     task: Annotated[str, typer.Option(help="Task the policy was trained on.")] = "multigoal",
     output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write.")] = Path("plot.png"),
     seed: Annotated[int, typer.Option(help="Seed of the plotted rollouts.")] = 0,
@@ -271,14 +289,16 @@ def config(
         table = Table("field", "value", "meaning", title=f"{algo} {title}")
         docs = field_docs(cls)
         for k, v in asdict(obj).items():
-            if k != "extra":
-                table.add_row(k, str(v), docs.get(k, ""))
+            table.add_row(k, str(v), docs.get(k, ""))
         out_console.print(table)
 
 
 from composable_sql.cli.discrete import register as _register_discrete  # noqa: E402
 
 _register_discrete(app)
+from composable_sql.cli.registry_cmds import registry_app  # noqa: E402
+
+app.add_typer(registry_app, name="registry")
 
 
 def main() -> None:

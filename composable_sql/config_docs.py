@@ -49,7 +49,7 @@ def _coerce(value: str, typ, key: str):
 def apply_overrides(cfg, pairs: dict[str, object] | None = None, strings: list[str] | None = None):
     """A copy of ``cfg`` with ``pairs`` (typed) and ``strings`` ("key=value") applied."""
     hints = typing.get_type_hints(type(cfg))
-    names = [f.name for f in dataclasses.fields(cfg) if f.name != "extra"]
+    names = [f.name for f in dataclasses.fields(cfg)]
     updates = dict(pairs or {})
     for item in strings or []:
         if "=" not in item:

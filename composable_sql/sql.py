@@ -8,7 +8,7 @@ softqlearning ``examples/mujoco_all_sql.py``.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -56,9 +56,6 @@ class SQLConfig:
     """Target update: 1.0 = hard copy (reference); < 1 = Polyak averaging with this rate."""
     grad_clip: float = 0.0
     """Clip Q and sampler gradient norms to this value (0 = no clipping)."""
-
-    extra: dict = field(default_factory=dict, repr=False)
-    """Unused by the learner; free-form notes carried into the card."""
 
 
 class SoftQLearner:

@@ -12,7 +12,7 @@ import json
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -97,7 +97,8 @@ def train(
         t, episode, ep_ret, ep_len = loop["t"], loop["episode"], loop["ep_ret"], loop["ep_len"]
         wall_offset, eval_time = loop["wall_s"], loop["eval_s"]
         result.curve, result.episodes = loop["curve"], loop["episodes"]
-        ep_actions = list(state["ep_actions"].numpy())
+        saved = state["ep_actions"].numpy()
+        ep_actions = [int(a) for a in saved] if discrete else list(saved)
         if t > cfg.steps:
             raise CsqlError(f"checkpoint is at step {t}, beyond the requested {cfg.steps} steps")
     obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
@@ -185,7 +186,8 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
     """Plain tensors, numbers and JSON strings only: loadable with weights_only=True."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    acts = np.asarray(ep_actions).reshape(len(ep_actions), -1) if ep_actions else np.zeros((0, act_dim))
+    # actions of the episode in progress: [n, act_dim] floats, or [n] ints (discrete)
+    acts = np.stack(ep_actions) if ep_actions else np.zeros((0, act_dim), np.float32)
     state = {
         "format": "csql-checkpoint-1",
         "meta": json.dumps(meta or {}, default=str, sort_keys=True),
@@ -193,7 +195,7 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
         "replay": replay.state_dict(),
         "rng": json.dumps(rng.bit_generator.state),
         "loop": json.dumps(loop, default=float),
-        "ep_actions": torch.from_numpy(acts.squeeze(-1) if act_dim == 1 and acts.dtype.kind == "i" else acts),
+        "ep_actions": torch.from_numpy(np.ascontiguousarray(acts)),
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
@@ -220,6 +222,3 @@ def _load_checkpoint(path, meta) -> dict:
                 )
     return state
 
-
-def config_dict(cfg) -> dict:
-    return asdict(cfg)
