@@ -55,6 +55,7 @@ def plot_maze_values(env, v: np.ndarray, pi: np.ndarray, output: str | Path, tit
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from composable_sql.tasks.maze import MOVES
 
     base = env.unwrapped
@@ -92,9 +93,9 @@ def plot_maze_values(env, v: np.ndarray, pi: np.ndarray, output: str | Path, tit
 def plot_discrete(policy, env, output: str | Path, episodes: int = 100, seed: int = 0) -> Path:
     """``csql plot`` for a maze: V and pi of the policy, titled with its rollout success rate."""
     import torch
-    from composable_sql.tasks.maze import MazeEnv
 
     from composable_sql.evaluation import rollout, summarize
+    from composable_sql.tasks.maze import MazeEnv
 
     if not isinstance(env.unwrapped, MazeEnv):
         raise CsqlError("the discrete plot draws mazes only")

@@ -41,7 +41,7 @@ class SoftDQNConfig:
     """Transitions per gradient step."""
     replay_size: int = 100_000
     """Replay buffer capacity (transitions)."""
-    target_update_interval: int = 250
+    target_update_interval: int = 50
     """Gradient steps between target-network updates."""
     target_tau: float = 1.0
     """Target update: 1.0 = hard copy; < 1 = Polyak averaging with this rate."""

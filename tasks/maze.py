@@ -29,11 +29,11 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from composable_sql.tasks import registry
-from composable_sql.tasks.registry import TaskSpec, register_task
 from gymnasium import spaces
 
 from composable_sql.errors import CsqlError
+from composable_sql.tasks import registry
+from composable_sql.tasks.registry import TaskSpec, register_task
 
 MAZE_DIR = Path(__file__).parent / "mazes"
 MAZE_PREFIX = "maze:"
@@ -421,7 +421,7 @@ _MAZE_DEFAULTS = dict(
     default_alpha=0.01,
     default_steps=20_000,
     reward_terms=("step_cost", "goal_reward"),
-    train_overrides={"warmup_steps": 0, "learning_starts": 500, "eval_every": 2000, "eval_episodes": 20},
+    train_overrides={"warmup_steps": 1000, "learning_starts": 500, "eval_every": 2000, "eval_episodes": 20},
 )
 
 if not isinstance(registry._TASKS, _TaskTable):
