@@ -28,6 +28,8 @@ class TrainOutput:
     replay_states: np.ndarray | None
     learner_config: object
     train_config: TrainConfig
+    replay_transitions: dict[str, np.ndarray] | None = None
+    """A bounded sample of (obs, act, next_obs, terminated), for the composition bounds."""
 
 
 TrainFn = Callable[..., TrainOutput]
@@ -83,7 +85,8 @@ def _continuous_train(
         checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
     )
     states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
-    return TrainOutput(learner.policy, result, states, cfg, tcfg)
+    transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
+    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
 
 
 def _sql_train(*args, **kwargs) -> TrainOutput:

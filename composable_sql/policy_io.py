@@ -33,6 +33,9 @@ SCHEMA_VERSION = 1
 CARD_FILE = "card.json"
 WEIGHTS_FILE = "weights.safetensors"
 STATES_FILE = "replay_states.safetensors"
+TRANSITIONS_FILE = "replay_transitions.safetensors"
+TRANSITION_KEYS = ("obs", "act", "next_obs", "terminated")
+"""The optional bounded transition sample (s, a, s', terminated), for fitted bound iteration."""
 
 # class name on the card -> builder(spec dict) -> module with .spec() and state_dict()
 POLICY_CLASSES: dict[str, Callable[[dict], torch.nn.Module]] = {
@@ -40,9 +43,26 @@ POLICY_CLASSES: dict[str, Callable[[dict], torch.nn.Module]] = {
 }
 
 
+# class name -> module that registers it on import (so loading needs no prior import)
+POLICY_MODULES: dict[str, str] = {
+    "TabularPolicy": "composable_sql.discrete_policy",
+    "CoordQPolicy": "composable_sql.discrete_policy",
+    "ComposedPolicy": "composable_sql.compose",
+    "ComposedTabularPolicy": "composable_sql.compose",
+}
+
+
 def register_policy_class(name: str, builder: Callable[[dict], torch.nn.Module]) -> None:
     """Let another policy type (discrete, composed) be saved and loaded in this format."""
     POLICY_CLASSES[name] = builder
+
+
+def _policy_builder(name: str) -> Callable[[dict], torch.nn.Module] | None:
+    if name not in POLICY_CLASSES and name in POLICY_MODULES:
+        import importlib
+
+        importlib.import_module(POLICY_MODULES[name])
+    return POLICY_CLASSES.get(name)
 
 
 def sha256_file(path: Path) -> str:
@@ -81,12 +101,14 @@ def save_policy(
     card: dict,
     replay_states: np.ndarray | None = None,
     overwrite: bool = False,
+    transitions: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Write the policy folder atomically; return its path.
 
     ``card`` gets the schema version, policy class/spec, versions and file hashes
     added. An existing folder is refused unless ``overwrite`` (then replaced whole,
-    never left half-written).
+    never left half-written). ``transitions``: optional arrays obs [N, S], act [N, A],
+    next_obs [N, S], terminated [N], written as a second payload (``TRANSITIONS_FILE``).
     """
     path = Path(path)
     if path.exists() and not overwrite:
@@ -101,6 +123,9 @@ def save_policy(
         if replay_states is not None:
             save_file({"obs": torch.as_tensor(replay_states).contiguous()}, tmp / STATES_FILE)
             files[STATES_FILE] = sha256_file(tmp / STATES_FILE)
+        if transitions is not None:
+            save_file(_transition_tensors(transitions), tmp / TRANSITIONS_FILE)
+            files[TRANSITIONS_FILE] = sha256_file(tmp / TRANSITIONS_FILE)
         full = {
             "schema_version": SCHEMA_VERSION,
             **card,
@@ -179,7 +204,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module,
     """Rebuild the policy from its card and weights, after verifying hashes."""
     path = Path(path)
     card = verify_policy(path)
-    builder = POLICY_CLASSES.get(card.get("policy_class", ""))
+    builder = _policy_builder(str(card.get("policy_class", "")))
     if builder is None:
         raise CsqlError(f"{path}: unknown policy class {card.get('policy_class')!r}")
     try:
@@ -197,3 +222,22 @@ def load_replay_states(path: str | Path) -> np.ndarray | None:
     if not (path / STATES_FILE).is_file():
         return None
     return load_file(path / STATES_FILE)["obs"].numpy()
+
+
+def _transition_tensors(transitions: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    missing = [k for k in TRANSITION_KEYS if k not in transitions]
+    if missing:
+        raise CsqlError(f"transition sample lacks {', '.join(missing)} (needs {', '.join(TRANSITION_KEYS)})")
+    out = {k: torch.as_tensor(np.asarray(transitions[k])).contiguous() for k in TRANSITION_KEYS}
+    n = {k: v.shape[0] for k, v in out.items()}
+    if len(set(n.values())) != 1:
+        raise CsqlError(f"transition sample arrays differ in length: {n}")
+    return out
+
+
+def load_replay_transitions(path: str | Path) -> dict[str, np.ndarray] | None:
+    """The bounded transition sample (obs, act, next_obs, terminated) stored with a policy, or None."""
+    path = Path(path)
+    if not (path / TRANSITIONS_FILE).is_file():
+        return None
+    return {k: v.numpy() for k, v in load_file(path / TRANSITIONS_FILE).items()}

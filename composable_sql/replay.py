@@ -54,6 +54,11 @@ class ReplayBuffer:
         n = min(n, self.size)
         return self.obs[rng.choice(self.size, size=n, replace=False)].copy()
 
+    def sample_transitions(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Up to n distinct stored transitions: obs [n, S], act [n, A], next_obs [n, S], terminated [n]."""
+        idx = rng.choice(self.size, size=min(n, self.size), replace=False)
+        return {f: getattr(self, f)[idx].copy() for f in ("obs", "act", "next_obs", "terminated")}
+
     def state_dict(self) -> dict:
         """Plain tensors and ints (loadable with ``torch.load(weights_only=True)``)."""
         out: dict = {"ptr": self.ptr, "size": self.size, "capacity": self.capacity}

@@ -61,6 +61,10 @@ def get_task(name: str) -> TaskSpec:
     try:
         return _TASKS[name]
     except KeyError:
+        if "+" in name:  # a combined task a+b (composable_sql.tasks.combined)
+            from composable_sql.tasks.combined import combined_spec
+
+            return combined_spec(name, get_task)
         raise CsqlError(
             f"unknown task {name!r}; known tasks: {', '.join(task_names())}"
         ) from None

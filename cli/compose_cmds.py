@@ -1,0 +1,128 @@
+"""``csql compose A B [C ...]``: compose registry entries by Q-addition into a new ``composed`` entry.
+
+Thin: parse, call ``composable_sql.composition_entry.compose_entry``, save, print.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from composable_sql.errors import CsqlError
+
+out_console = Console()
+
+
+def compose(
+    parents: Annotated[list[str], typer.Argument(help="Two or more entries (name, name@VERSION, folder or .pt).")],
+    weights: Annotated[
+        str | None, typer.Option(help="Comma-separated weights, one per entry (default: the mean 1/n; 1,1 = sum).")
+    ] = None,
+    name: Annotated[str | None, typer.Option(help="Entry name (default: the parents' names joined by '+').")] = None,
+    fit_steps: Annotated[int, typer.Option(help="Sampler-fit gradient steps (continuous; no env steps).")] = 500,
+    warm_start: Annotated[
+        str | None, typer.Option(help="Start the composed sampler from this parent's sampler (one of the entries).")
+    ] = None,
+    batch: Annotated[int, typer.Option(help="States per sampler-fit step.")] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the sampler fit, bounds and evaluation.")] = 0,
+    bounds: Annotated[bool, typer.Option(help="Compute the bound report for the card.")] = True,
+    bound_iterations: Annotated[int, typer.Option(help="Fitted iterations of the bound network.")] = 30,
+    eval_episodes: Annotated[int, typer.Option(help="Episodes on the combined task (0: no evaluation).")] = 20,
+    registry: Annotated[
+        Path | None, typer.Option(help="Registry root (default: $CSQL_REGISTRY, else the policies/ store).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
+):
+    """Compose entries by adding their soft Q-functions; store a `composed` entry with a bound report."""
+    from composable_sql.algos import resolve_device
+    from composable_sql.cli.main import _threads
+    from composable_sql.compose import parse_weights
+    from composable_sql.composition_entry import compose_entry, load_parent
+    from composable_sql.registry import Registry, entry_name_for_task, validate_name
+
+    _threads(threads)
+    if len(parents) < 2:
+        raise CsqlError(f"compose needs at least two entries (got {len(parents)})")
+    if fit_steps < 0:
+        raise CsqlError(f"--fit-steps must be >= 0 (got {fit_steps})")
+    if batch <= 0 or eval_episodes < 0 or bound_iterations <= 0:
+        raise CsqlError("--batch and --bound-iterations must be positive, --eval-episodes >= 0")
+    w = parse_weights(weights)
+    device = resolve_device(device)
+    reg = Registry(registry)
+    loaded = [load_parent(ref, reg, device) for ref in parents]
+    warm = None
+    if warm_start is not None:
+        matches = [i for i, ref in enumerate(parents) if warm_start in (ref, loaded[i].ref)]
+        if not matches:
+            raise CsqlError(
+                f"--warm-start {warm_start!r} is not one of the entries being composed ({', '.join(parents)})"
+            )
+        warm = matches[0]
+    if name is None:
+        stems = [str(p.card.get("name") or p.card.get("task") or "policy") for p in loaded]
+        name = entry_name_for_task("+".join(stems))
+    validate_name(name)
+    command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    res = compose_entry(loaded, w, fit_steps, warm, seed, batch, bounds=bounds, eval_episodes=eval_episodes,
+                        command=command, bound_iterations=bound_iterations)
+    entry = reg.save(name, res.policy, res.card, res.states)
+    _summary(res.card, entry)
+
+
+def _fmt(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _summary(card: dict, entry) -> None:
+    table = Table(title=f"composed {entry.ref}", show_header=True)
+    table.add_column("")
+    table.add_column("value", justify="right")
+    for p in card["parents"]:
+        table.add_row(f"parent {p['ref']}", f"weight {p['weight']:.4g} (task {p['task']})")
+    fit = card.get("fit") or {}
+    if fit:
+        warm = f", warm start {fit['warm_start']}" if fit.get("warm_start") else ""
+        table.add_row("sampler fit", f"{fit['steps']} gradient steps on {fit['states']} states{warm}, "
+                                     f"{fit['wall_s']:.1f} s, 0 env steps")
+    else:
+        table.add_row("policy", "exact: softmax(Q_Sigma / alpha)")
+    b = card.get("bounds") or {}
+    if b.get("available"):
+        table.add_row("per-step gap g (mean / max)", f"{_fmt(b['step_gap']['mean'])} / {_fmt(b['step_gap']['max'])}")
+        table.add_row("global C bound gap / Lemma 1", f"{_fmt(b['global']['c_gap'])} / {_fmt(b['global']['c_lemma1'])}")
+        for key in ("fitted", "exact"):
+            if key in b:
+                f = b[key]
+                table.add_row(f"{key} C at start (E_pi) gap / Lemma 1",
+                              f"{_fmt(f['c_gap']['start_mean_over_pi'])} / {_fmt(f['c_lemma1']['start_mean_over_pi'])}")
+                table.add_row(f"{key} D at start (E_pi) gap / Thm 1",
+                              f"{_fmt(f['d_gap']['start_mean_over_pi'])} / {_fmt(f['d_lemma1']['start_mean_over_pi'])}")
+        table.add_row("units", "reward units")
+    elif b:
+        table.add_row("bounds", b.get("reason", "not available"))
+    m = card.get("metrics") or {}
+    if m:
+        shown = {k: v for k, v in m.items() if k not in ("task", "episodes") and not isinstance(v, dict)}
+        table.add_row(f"eval on {m['task']} ({m['episodes']} episodes)",
+                      ", ".join(f"{k} {_fmt(v)}" for k, v in shown.items()))
+    else:
+        table.add_row("eval", "no combined task is known for these parents")
+    out_console.print(table)
+    out_console.print(f"saved [bold]{entry.ref}[/bold] ({entry.path})")
+    if m:
+        out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``compose`` to the ``csql`` app."""
+    from composable_sql.cli.main import cli_errors
+
+    app.command("compose")(cli_errors(compose))

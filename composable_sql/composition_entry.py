@@ -1,0 +1,257 @@
+"""Building a ``composed`` registry entry: load parents, check, compose, fit, bound, evaluate, card.
+
+The library half of ``csql compose`` (the CLI only parses and prints). Continuous parents get
+a composed sampler fitted on the union of their stored replay states and a bound report from
+their stored transitions (``bounds_continuous``); discrete parents compose exactly, and when
+their task exposes its exact model (``env.mdp()``) the bounds are the exact tabular fixed points
+(``bounds``) for the learned tables.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from composable_sql.bounds import (
+    composition_gap,
+    divergence_fixed_point,
+    global_bound,
+    lemma1_step,
+    policy_divergence_fixed_point,
+)
+from composable_sql.compose import (
+    ComposedPolicy,
+    ComposedTabularPolicy,
+    check_compatible,
+    compose,
+    fit_composed_sampler,
+    resolve_weights,
+)
+from composable_sql.errors import CsqlError
+from composable_sql.policy_io import load_replay_states, load_replay_transitions
+
+
+@dataclass
+class Parent:
+    """A loaded constituent: its reference, policy, card and stored payloads (may be None)."""
+
+    ref: str
+    policy: torch.nn.Module
+    card: dict
+    states: np.ndarray | None = None
+    transitions: dict | None = None
+
+
+@dataclass
+class ComposeResult:
+    policy: torch.nn.Module
+    card: dict
+    states: np.ndarray | None
+    parents: list[Parent] = field(default_factory=list)
+
+
+def load_parent(ref: str, registry, device: str = "cpu") -> Parent:
+    """Load ``ref`` (policy folder, ``.pt`` export or registry ``name[@v]``) with its stored samples."""
+    from composable_sql.registry import load_any
+
+    policy, card = load_any(ref, registry, device)
+    p = Path(ref).expanduser()
+    folder = p if p.is_dir() else None
+    if folder is None and not p.is_file():
+        folder = registry.resolve(ref)
+        ref = f"{card.get('name', ref.split('@')[0])}@{card.get('version', folder.name)}"
+    states = load_replay_states(folder) if folder is not None else None
+    transitions = load_replay_transitions(folder) if folder is not None else None
+    return Parent(ref, policy, card, states, transitions)
+
+
+def combined_task_name(cards: list[dict]) -> str | None:
+    """``a+b`` from the parents' tasks if that combined task resolves, else None."""
+    from composable_sql.tasks import get_task
+
+    tasks = [c.get("task") for c in cards]
+    if not all(isinstance(t, str) and t for t in tasks):
+        return None
+    name = "+".join(tasks)
+    try:
+        get_task(name)
+    except CsqlError:
+        return None
+    return name
+
+
+def start_states(task: str, n: int = 32, seed: int = 0) -> np.ndarray:
+    """[n, S] reset observations of ``task`` (seeds seed..seed+n-1)."""
+    from composable_sql.tasks import make_env
+
+    env = make_env(task)
+    return np.stack([np.asarray(env.reset(seed=seed + i)[0], np.float32).reshape(-1) for i in range(n)])
+
+
+def compose_entry(
+    parents: list[Parent],
+    weights: list[float] | None = None,
+    fit_steps: int = 500,
+    warm_start: int | None = None,
+    seed: int = 0,
+    batch: int = 128,
+    kernel_particles: int = 16,
+    lr: float = 1e-3,
+    bounds: bool = True,
+    eval_episodes: int = 20,
+    command: str = "",
+    bound_iterations: int = 30,
+) -> ComposeResult:
+    """Check, compose, fit (continuous), bound and evaluate; returns the policy and its card.
+
+    warm_start: index of the parent whose sampler initialises the composed sampler (None: fresh).
+    The card is kind ``composed`` with ``parents`` (ref, task, weight), ``weights``, ``fit``,
+    ``bounds`` (reward units) and ``metrics`` (evaluation on the combined task, when it resolves).
+    """
+    cards = [p.card for p in parents]
+    check_compatible(cards, [p.ref for p in parents])
+    w = resolve_weights(len(parents), weights)
+    policies = [p.policy for p in parents]
+    discrete = cards[0]["action"] == "discrete"
+    task = combined_task_name(cards)
+    states = _union([p.states for p in parents])
+    fit_info: dict = {}
+    if discrete:
+        policy = compose(policies, w)
+        bound = discrete_bound_report(policy, task) if bounds else None
+    else:
+        if fit_steps > 0 and states is None:
+            raise CsqlError("the parents store no replay states, so the composed sampler cannot be fitted "
+                            "(retrain them with a state sample, or pass --fit-steps 0)")
+        policy = compose(policies, w, warm_start=warm_start, seed=seed)
+        fit = fit_composed_sampler(policy, states if states is not None else np.zeros((0, 1)), fit_steps, batch,
+                                   kernel_particles, lr=lr, seed=seed)
+        fit_info = {"steps": fit.steps, "wall_s": round(fit.wall_s, 3), "batch": batch,
+                    "kernel_particles": kernel_particles, "lr": lr, "states": 0 if states is None else len(states),
+                    "warm_start": None if warm_start is None else parents[warm_start].ref, "curve": fit.curve}
+        bound = continuous_bound_report(policy, parents, states, task, seed, bound_iterations) if bounds else None
+    metrics = evaluate_on(policy, task, eval_episodes, seed) if task and eval_episodes > 0 else {}
+    card = {
+        "kind": "composed",
+        "action": cards[0]["action"],
+        "algo": "compose",
+        "task": task,
+        "reward_terms": _reward_terms(cards),
+        "alpha": cards[0]["alpha"],
+        "gamma": cards[0]["gamma"],
+        "observation_space": cards[0]["observation_space"],
+        "action_space": cards[0]["action_space"],
+        "networks": {k: v for k, v in policy.spec().items() if "hidden" in k or k.endswith("_dim")},
+        "command": command,
+        "config": {"weights": w, "fit_steps": fit_steps, "seed": seed},
+        "seed": seed,
+        "weights": w,
+        "parents": [{"ref": p.ref, "task": p.card.get("task"), "weight": wi} for p, wi in zip(parents, w, strict=True)],
+        "fit": fit_info,
+        "bounds": bound,
+        "metrics": metrics,
+        "curve": [],
+        "train_steps": 0,
+    }
+    return ComposeResult(policy, card, states, parents)
+
+
+def _union(arrays: list[np.ndarray | None]) -> np.ndarray | None:
+    have = [np.asarray(a, np.float32) for a in arrays if a is not None and len(a)]
+    return np.concatenate(have) if have else None
+
+
+def _reward_terms(cards: list[dict]) -> list[str]:
+    return [f"{c.get('task')}/{t}" for c in cards for t in (c.get("reward_terms") or [])]
+
+
+def continuous_bound_report(
+    policy: ComposedPolicy,
+    parents: list[Parent],
+    states: np.ndarray | None,
+    task: str | None,
+    seed: int,
+    iterations: int = 30,
+) -> dict:
+    """:func:`composable_sql.bounds_continuous.bound_report` on the parents' transitions (if they stored any)."""
+    from composable_sql.bounds_continuous import bound_report
+
+    have = [p.transitions for p in parents if p.transitions is not None]
+    if not have:
+        return {"units": "reward units", "available": False,
+                "reason": "the parents store no transition sample (train them with csql train to get one)"}
+    trans = {k: np.concatenate([np.asarray(t[k]) for t in have]) for k in ("obs", "act", "next_obs", "terminated")}
+    s0 = start_states(task, seed=seed) if task else None
+    report = bound_report(policy, trans, states if states is not None else trans["obs"], s0, iterations=iterations,
+                          seed=seed)
+    report["available"] = True
+    report["start_states_from"] = f"resets of {task}" if task else "stored transitions"
+    return report
+
+
+def discrete_bound_report(policy: ComposedTabularPolicy, task: str | None) -> dict:
+    """Per-state gap and, with the task's exact model, the exact C and D fixed points (reward units).
+
+    With the learned tables standing in for Q*_i: g = sum_i w_i V_i - V_Sigma, the Lemma-1 term,
+    C = gamma P (step + max C), D = gamma P E_{pi_Sigma}[C + D] (``composable_sql.bounds``), reported
+    at the task's start cell (mean over pi_Sigma, and max over actions) and as global bounds.
+    """
+    parts = [q.cpu().numpy() for q in policy.q_parts]
+    w, alpha, gamma = policy.weights, policy.alpha, policy.gamma
+    gap, l1 = composition_gap(parts, w, alpha), lemma1_step(parts, w, alpha)
+    report: dict = {"units": "reward units", "available": True, "alpha": alpha, "gamma": gamma, "weights": w,
+                    "step_gap": _stats(gap), "step_lemma1": _stats(l1),
+                    "global": {"c_gap": global_bound(gap, gamma), "c_lemma1": global_bound(l1, gamma)},
+                    "notes": ["reward units; the learned tables stand in for Q*_i"]}
+    model = _exact_model(task, alpha)
+    if model is None:
+        report["notes"].append("no exact model (env.mdp()) for the combined task: C and D not computed")
+        return report
+    P, start = model
+    pi = policy.probs(torch.arange(policy.n_states)).double().numpy()
+    fitted = {}
+    for key, step in (("gap", gap), ("lemma1", l1)):
+        c = divergence_fixed_point(P, step, gamma)
+        d = policy_divergence_fixed_point(P, c, pi, gamma)
+        for label, x in ((f"c_{key}", c), (f"d_{key}", d)):
+            fitted[label] = {"start_mean_over_pi": float(pi[start] @ x[start]),
+                             "start_max_over_a": float(x[start].max())}
+    report["exact"] = fitted
+    return report
+
+
+def _exact_model(task: str | None, alpha: float):
+    """(P [S, A, S], start cell) of the task's first constituent if it has ``mdp()``, else None."""
+    if not task:
+        return None
+    from composable_sql.tasks import make_env
+
+    env = make_env(task).unwrapped
+    base = env.envs[0] if hasattr(env, "envs") else env
+    if not hasattr(base, "mdp"):
+        return None
+    P, _ = base.mdp(alpha)
+    obs, _ = env.reset(seed=0)
+    return P, int(obs)
+
+
+def evaluate_on(policy, task: str, episodes: int, seed: int) -> dict:
+    """Roll ``policy`` out on ``task`` (its metrics, plus the task name)."""
+    from composable_sql.evaluation import rollout, summarize
+    from composable_sql.tasks import get_task, make_env
+
+    spec = get_task(task)
+    m = summarize(rollout(policy, make_env(task), episodes, seed), spec.metrics)
+    return {"task": task, **m}
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, np.float64)
+    finite = x[np.isfinite(x)]
+    if not len(finite):
+        return {"mean": math.nan, "max": math.nan, "min": math.nan}
+    return {"mean": float(finite.mean()), "max": float(finite.max()), "min": float(finite.min())}

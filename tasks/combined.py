@@ -1,0 +1,128 @@
+"""Combined tasks ``a+b[+c...]``: the constituents' dynamics, the weighted mean of their rewards.
+
+A combined task steps one env per constituent in lockstep with the same actions (they must
+share dynamics: equal spaces, and equal observations after every reset and step, checked).
+Its reward is the composition's r_C = sum_i w_i r_i with w_i = 1/n (the paper's mean; DESIGN §2),
+where r_i is the sum of the terms the constituent declares in ``info['reward_terms']`` (checked
+against its reward, so an undeclared term is an error, not a silent mismatch). It ends when
+any constituent ends; ``info['success']`` is the conjunction of the constituents' successes.
+``info['reward_terms']`` lists every weighted term as ``task/term``; ``info['parts']`` holds
+each constituent's own info.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from composable_sql.errors import CsqlError
+from composable_sql.spaces import space_to_json
+from composable_sql.tasks.registry import TaskSpec
+
+SEPARATOR = "+"
+
+
+class CombinedEnv(gym.Env):
+    """Constituent envs stepped together; reward = sum_i w_i (sum of the terms of r_i), reward units."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, specs: Sequence[TaskSpec], weights: Sequence[float] | None = None, **kwargs):
+        self.names = [s.name for s in specs]
+        self.envs = [s.factory(**kwargs) for s in specs]
+        n = len(self.envs)
+        self.weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, np.float64)
+        first = self.envs[0]
+        for name, env in zip(self.names[1:], self.envs[1:], strict=True):
+            for key in ("observation_space", "action_space"):
+                if space_to_json(getattr(env, key)) != space_to_json(getattr(first, key)):
+                    raise CsqlError(
+                        f"tasks {self.names[0]!r} and {name!r} cannot be combined: their {key.replace('_', ' ')}s "
+                        f"differ ({getattr(first, key)} vs {getattr(env, key)})"
+                    )
+        self.observation_space, self.action_space = first.observation_space, first.action_space
+
+    def _same(self, observations: list, when: str):
+        for name, o in zip(self.names[1:], observations[1:], strict=True):
+            if not np.allclose(np.asarray(o, np.float64), np.asarray(observations[0], np.float64)):
+                raise CsqlError(
+                    f"tasks {self.names[0]!r} and {name!r} do not share dynamics: their observations differ "
+                    f"after {when}, so they cannot be combined"
+                )
+        return observations[0]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        outs = [env.reset(seed=seed, options=options) for env in self.envs]
+        obs = self._same([o for o, _ in outs], "reset")
+        return obs, {**outs[0][1], "parts": dict(zip(self.names, [i for _, i in outs], strict=True))}
+
+    def step(self, action):
+        outs = [env.step(action) for env in self.envs]
+        obs = self._same([o[0] for o in outs], "a step")
+        terms, parts, total = {}, {}, 0.0
+        for name, w, (_, rew, _, _, info) in zip(self.names, self.weights, outs, strict=True):
+            declared = info.get("reward_terms")
+            if not isinstance(declared, dict):
+                raise CsqlError(f"task {name!r} does not declare its reward terms in info['reward_terms']")
+            r_i = float(sum(declared.values()))
+            if abs(r_i - float(rew)) > 1e-6 * (1.0 + abs(float(rew))):
+                raise CsqlError(f"task {name!r}: its declared reward terms sum to {r_i:g}, but its reward is {rew:g}")
+            terms.update({f"{name}/{k}": float(w) * float(v) for k, v in declared.items()})
+            parts[name] = info
+            total += float(w) * r_i
+        info = {**outs[0][4], "reward_terms": terms, "parts": parts,
+                "success": all(bool(o[4].get("success", False)) for o in outs)}
+        terminated = any(bool(o[2]) for o in outs)
+        truncated = any(bool(o[3]) for o in outs)
+        return obs, total, terminated, truncated, info
+
+
+def split_name(name: str) -> list[str]:
+    """``"a+b+c"`` -> ``["a", "b", "c"]`` (at least two non-empty parts, else a CsqlError)."""
+    parts = name.split(SEPARATOR)
+    if len(parts) < 2 or any(not p for p in parts):
+        raise CsqlError(f"combined task {name!r} must name two or more tasks joined by '+', e.g. a+b")
+    return parts
+
+
+def combined_spec(name: str, lookup) -> TaskSpec:
+    """The TaskSpec of ``a+b[+...]`` from the constituents' specs (``lookup(name) -> TaskSpec``).
+
+    Horizon: the shortest constituent horizon. Defaults (alpha, steps, learner and loop
+    overrides) come from the first constituent; every constituent must have the same action
+    kind and declare reward terms.
+    """
+    specs = [lookup(p) for p in split_name(name)]
+    for s in specs:
+        if not s.reward_terms:
+            raise CsqlError(f"task {s.name!r} declares no reward terms, so it cannot be part of a combined task")
+        if s.action != specs[0].action:
+            raise CsqlError(
+                f"tasks {specs[0].name!r} ({specs[0].action} actions) and {s.name!r} ({s.action} actions) "
+                "cannot be combined"
+            )
+    first = specs[0]
+    metric_fns = list(dict.fromkeys(s.metrics for s in specs if s.metrics is not None))
+
+    def metrics(final_infos: list[dict]) -> dict:
+        out: dict = {}
+        for fn in metric_fns:
+            out.update(fn(final_infos))
+        return out
+
+    return TaskSpec(
+        name=name,
+        factory=lambda **kw: CombinedEnv(specs, **kw),
+        horizon=min(s.horizon for s in specs),
+        description="combined: mean of " + ", ".join(s.name for s in specs),
+        action=first.action,
+        default_alpha=first.default_alpha,
+        default_steps=first.default_steps,
+        reward_terms=tuple(f"{s.name}/{t}" for s in specs for t in s.reward_terms),
+        learner_overrides=dict(first.learner_overrides),
+        train_overrides=dict(first.train_overrides),
+        metrics=metrics if metric_fns else None,
+    )
