@@ -92,7 +92,9 @@ def train(
         Path | None, typer.Option(help="Write a plain policy folder here instead of a registry entry.")
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out folder.")] = False,
-    entry_name: Annotated[str | None, typer.Option("--name", help="Registry entry name (default: the task name).")] = None,
+    entry_name: Annotated[
+        str | None, typer.Option("--name", help="Registry entry name (default: the task name).")
+    ] = None,
     registry: Annotated[
         Path | None, typer.Option(help="Registry root (default: $CSQL_REGISTRY, else the policies/ store).")
     ] = None,
