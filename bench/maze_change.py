@@ -184,8 +184,8 @@ def run_one(setting: Setting, learner: Learner, seed: int) -> dict:
         out["alt_route_cells_visited"] = float((state["visits"][alt] > 0).mean())
     else:
         out["alt_route_visit_fraction"] = out["alt_route_cells_visited"] = None
-    out["success"] = [int(s) for s in succ]
-    out["length"] = [int(e["length"]) for e in eps]
+    out["steps_total"] = int(steps[-1])
+    out["success"] = "".join("1" if s else "0" for s in succ)  # per training episode, in order
     return out
 
 
@@ -260,7 +260,7 @@ def plot(runs: dict, path: Path) -> None:
             n_max = int(max(x for x in [*reached[np.isfinite(reached)], 1])) + 1
             x = np.arange(1, n_max + 1)
             left.step(x, (reached[None, :] <= x[:, None]).mean(1), where="post", color=col, label=name)
-            curves = [_moving(np.asarray(r["success"][r["before_episodes"]:]), WINDOW)
+            curves = [_moving(np.frombuffer(r["success"][r["before_episodes"]:].encode(), np.uint8) - ord("0"), WINDOW)
                       for r in rs if r["before_episodes"]]
             if not curves:
                 continue
@@ -338,7 +338,9 @@ def main() -> None:
         "summary": summarize(runs),
         "runs": runs,
     }
-    (args.out / "maze_change.json").write_text(json.dumps(result, indent=1))
+    runs_text = json.dumps(result.pop("runs"), separators=(",", ":"))  # compact: one long line of raw runs
+    text = json.dumps(result, indent=1)
+    (args.out / "maze_change.json").write_text(text[:-2] + ',\n "runs": ' + runs_text + "\n}\n")
     plot(runs, args.out / "maze_change.png")
     print(f"wrote {args.out / 'maze_change.json'} and maze_change.png in {result['wall_s']} s")
 

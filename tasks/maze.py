@@ -13,10 +13,12 @@ wall stays put. With probability ``slip`` the chosen move is replaced by one dra
 uniformly from all moves. Reward per step: ``-step_cost``, plus ``goal_reward`` on
 entering G, which terminates the episode.
 
-``MazeEnv.mdp()`` gives the exact arrays (P[s, a, s'], R[s, a]) of this dynamics for
+``MazeEnv.mdp(alpha)`` gives the exact arrays (P[s, a, s'], R[s, a]) of this dynamics for
 ``composable_sql.soft_vi``. Task names: ``maze-two-routes``, ``maze-large`` (and
 ``-blocked`` variants that start in the changed layout), and ``maze:FILE`` for a
-user's maze file.
+user's maze file: importing this module makes the task registry's table resolve
+``maze:``-prefixed names on lookup (``_TaskTable``), so every command that takes
+``--task`` loads maze files with no extra option.
 """
 
 from __future__ import annotations
