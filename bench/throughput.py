@@ -51,14 +51,35 @@ class StandIn(gym.Env):
         return obs, float(-np.sum(np.square(action))), False, self.t >= HORIZON, {"success": False}
 
 
-def sql_learner(compile_nets: bool):
+def naive_pair_forward(self, state, other):
+    """The unbatched alternative: copy the state to every particle and concatenate.
+
+    Mathematically the same function as PairMLP.forward (W [s; a] = W_s s + W_a a), but
+    the state half of the first layer is computed once per particle instead of once per state.
+    """
+    if other.dim() == state.dim() + 1:
+        state = state.unsqueeze(-2).expand(*other.shape[:-1], state.shape[-1])
+    h = torch.relu(self.state_in(state) + self.other_in(other))
+    return self.head(self.body(h))
+
+
+def sql_learner(variant: str = "default"):
+    """variant: default | naive (per-particle concatenation) | unfused (for-loop Adam) | compiled."""
+    from composable_sql.networks import PairMLP
     from composable_sql.sql import SoftQLearner, SQLConfig
 
     cfg = SQLConfig(alpha=0.1, hidden=(128, 128), batch_size=128, kernel_particles=16, value_particles=16)
     learner = SoftQLearner(OBS, ACT, cfg, "cpu", 0)
-    if compile_nets:
-        for mod in (learner.policy.q, learner.policy.sampler, learner.q_target):
-            mod.forward = torch.compile(mod.forward, dynamic=False)
+    nets = (learner.policy.q.net, learner.policy.sampler.net, learner.q_target.net)
+    if variant == "naive":
+        for net in nets:
+            net.forward = naive_pair_forward.__get__(net, PairMLP)
+    if variant == "unfused":
+        learner.q_opt = torch.optim.Adam(learner.policy.q.parameters(), lr=cfg.qf_lr, fused=False)
+        learner.s_opt = torch.optim.Adam(learner.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=False)
+    if variant == "compiled":
+        for net in nets:
+            net.forward = torch.compile(net.forward, dynamic=False)
     return learner, cfg
 
 
@@ -106,7 +127,7 @@ def time_sb3_updates(n: int) -> float:
 def time_sql_loop(n: int) -> float:
     from composable_sql.training import TrainConfig, train
 
-    learner, cfg = sql_learner(False)
+    learner, cfg = sql_learner()
     tcfg = TrainConfig(steps=1000 + n, warmup_steps=1000, learning_starts=1000, eval_every=0, eval_episodes=1)
     t_fill = time.perf_counter()
     train(learner, StandIn, TrainConfig(steps=1000, warmup_steps=1000, learning_starts=1001, eval_every=0,
@@ -144,18 +165,19 @@ def main() -> None:
         have_sb3 = False
         print("stable-baselines3 not installed: pip install -e '.[bench]' to compare")
 
-    runs: dict[str, list[float]] = {"sql": [], "sql_compiled": [], "sb3_sac": [], "sql_loop": [], "sb3_sac_loop": []}
-    eager, cfg = sql_learner(False)
-    compiled = None
-    if args.compile:
+    variants = ["default", "naive", "unfused"] + (["compiled"] if args.compile else [])
+    learners = {}
+    for v in variants:
         t = time.perf_counter()
-        compiled, _ = sql_learner(True)
-        time_sql_updates(compiled, cfg, 10)
-        print(f"torch.compile warm-up {time.perf_counter() - t:.1f}s")
+        learners[v] = sql_learner(v)
+        if v == "compiled":
+            time_sql_updates(*learners[v], 10)
+            print(f"torch.compile warm-up {time.perf_counter() - t:.1f}s")
+    runs: dict[str, list[float]] = {f"sql_{v}": [] for v in variants}
+    runs.update({"sb3_sac": [], "sql_loop": [], "sb3_sac_loop": []})
     for rep in range(args.repeats):
-        runs["sql"].append(time_sql_updates(eager, cfg, args.updates))
-        if compiled is not None:
-            runs["sql_compiled"].append(time_sql_updates(compiled, cfg, args.updates))
+        for v in variants:
+            runs[f"sql_{v}"].append(time_sql_updates(*learners[v], args.updates))
         if have_sb3:
             runs["sb3_sac"].append(time_sb3_updates(args.updates))
         runs["sql_loop"].append(time_sql_loop(args.updates // 2))
@@ -163,7 +185,7 @@ def main() -> None:
             runs["sb3_sac_loop"].append(time_sb3_loop(args.updates // 2))
         print(f"repeat {rep}: " + ", ".join(f"{k} {v[-1]:.0f}/s" for k, v in runs.items() if v))
     best = {k: max(v) for k, v in runs.items() if v}
-    sql = max(best["sql"], best.get("sql_compiled", 0.0))
+    sql = best["sql_default"]
     payload = {
         "benchmark": "throughput",
         "command": command(),
@@ -172,13 +194,17 @@ def main() -> None:
         "config": {"obs_dim": OBS, "act_dim": ACT, "hidden": [128, 128], "batch": 128, "kernel_particles": 16,
                    "value_particles": 16, "sb3": "SAC MlpPolicy net_arch [128,128], twin critics, auto entropy"},
         "sql_updates_per_s": round(sql, 1),
-        "sql_eager_updates_per_s": round(best["sql"], 1),
-        "sql_compiled_updates_per_s": round(best["sql_compiled"], 1) if "sql_compiled" in best else None,
         "sb3_sac_updates_per_s": round(best["sb3_sac"], 1) if have_sb3 else None,
         "ratio": round(sql / best["sb3_sac"], 3) if have_sb3 else None,
         "sql_loop_steps_per_s": round(best["sql_loop"], 1),
         "sb3_sac_loop_steps_per_s": round(best["sb3_sac_loop"], 1) if have_sb3 else None,
         "loop_ratio": round(best["sql_loop"] / best["sb3_sac_loop"], 3) if have_sb3 else None,
+        "ablations_updates_per_s": {
+            "default (state once per state, fused Adam)": round(sql, 1),
+            "naive per-particle concatenation": round(best["sql_naive"], 1),
+            "for-loop Adam instead of fused": round(best["sql_unfused"], 1),
+            **({"torch.compile of the networks": round(best["sql_compiled"], 1)} if "sql_compiled" in best else {}),
+        },
         "all_repeats": runs,
     }
     path = write_json("throughput", payload)
@@ -193,14 +219,14 @@ def plot(p: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names, vals = [], []
-    for label, key in (("SQL eager", "sql_eager_updates_per_s"), ("SQL compiled", "sql_compiled_updates_per_s"),
-                       ("SB3 SAC", "sb3_sac_updates_per_s"), ("SQL loop", "sql_loop_steps_per_s"),
-                       ("SB3 SAC loop", "sb3_sac_loop_steps_per_s")):
+    names = [f"SQL: {k}" for k in p["ablations_updates_per_s"]]
+    vals = list(p["ablations_updates_per_s"].values())
+    for label, key in (("SB3 SAC", "sb3_sac_updates_per_s"), ("SQL full loop (env steps/s)", "sql_loop_steps_per_s"),
+                       ("SB3 SAC full loop (env steps/s)", "sb3_sac_loop_steps_per_s")):
         if p.get(key):
             names.append(label)
             vals.append(p[key])
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(9, 3.8))
     ax.barh(names, vals, color=["tab:blue" if "SQL" in n else "tab:orange" for n in names])
     ax.set_xlabel("updates/s (loop: env steps/s at 1 update per step)")
     ax.set_title(f"throughput, {p['machine']['cores']} cores, {p['threads']} torch threads")
