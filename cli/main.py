@@ -156,10 +156,11 @@ def train(
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, make_env(task), result, algo, command)
     if reg is None:
-        path = save_policy(out, result.policy, card, result.replay_states, overwrite=overwrite)
+        path = save_policy(out, result.policy, card, result.replay_states, overwrite=overwrite,
+                           transitions=result.replay_transitions)
         shown, png, saved = path, f"{path}/plot.png", str(path)
     else:
-        entry = reg.save(entry_name, result.policy, card, result.replay_states)
+        entry = reg.save(entry_name, result.policy, card, result.replay_states, result.replay_transitions)
         path, png, saved = entry.path, "plot.png", f"{entry.ref} ({entry.path})"
         shown = entry.ref if registry is None else path
     _print_metrics(result.result.final, f"{algo} on {task} after {result.result.steps} steps")
@@ -301,6 +302,7 @@ _register_discrete(app)
 from composable_sql.cli.registry_cmds import registry_app  # noqa: E402
 
 app.add_typer(registry_app, name="registry")
+__import__("composable_sql.cli.compose_cmds", fromlist=["register"]).register(app)  # csql compose
 
 
 def main() -> None:

@@ -1,0 +1,275 @@
+"""Composition by Q-addition: exact discrete policy, fitted sampler, bounds, registry and CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from typer.testing import CliRunner
+
+from composable_sql.bounds import renyi_half_importance, tabular_bounds
+from composable_sql.bounds_continuous import composition_steps_importance, fit_bound_network
+from composable_sql.compose import (
+    ComposedPolicy,
+    ComposedTabularPolicy,
+    WeightedQSum,
+    check_compatible,
+    compose,
+    compose_discrete,
+    fit_composed_sampler,
+)
+from composable_sql.discrete_policy import TabularPolicy
+from composable_sql.errors import CsqlError
+from composable_sql.policy import EnergyPolicy
+from composable_sql.registry import Registry
+from composable_sql.soft_vi import soft_value_iteration
+from composable_sql.tasks import make_env
+from tests.helpers import TINY_SQL
+
+runner = CliRunner()
+
+
+def _card(**kw) -> dict:
+    box = {"type": "Box", "shape": [2], "low": [-7.0, -7.0], "high": [7.0, 7.0], "dtype": "float32"}
+    act = {"type": "Box", "shape": [2], "low": [-1.0, -1.0], "high": [1.0, 1.0], "dtype": "float32"}
+    base = {"kind": "trained", "action": "continuous", "algo": "sql", "task": "t", "alpha": 1.0, "gamma": 0.9,
+            "observation_space": box, "action_space": act, "reward_terms": ["r"]}
+    base.update(kw)
+    return base
+
+
+# --------------------------------------------------------------------------- discrete: exact
+def test_composed_discrete_policy_is_the_exact_softmax_of_the_summed_q():
+    rng = np.random.default_rng(0)
+    S, A, alpha, gamma = 6, 3, 0.4, 0.9
+    P = rng.dirichlet(np.ones(S), size=(S, A))
+    rewards = [rng.normal(size=(S, A)) for _ in range(2)]
+    q_star = [soft_value_iteration(P, r, alpha, gamma).q for r in rewards]
+    parts = [TabularPolicy(S, A, alpha, gamma, q) for q in q_star]
+    w = [0.3, 0.7]
+    composed = compose_discrete(parts, w)
+    assert isinstance(composed, ComposedTabularPolicy)
+    exact = tabular_bounds(P, rewards, w, alpha, gamma)
+    np.testing.assert_allclose(composed.q.numpy(), exact.q_sigma, atol=1e-12)
+    np.testing.assert_allclose(composed.probs(np.arange(S)).numpy(), exact.pi_sigma, atol=1e-10)
+    # and not the policy of one constituent
+    assert not np.allclose(composed.probs(np.arange(S)).numpy(), parts[1].probs(np.arange(S)).numpy(), atol=1e-3)
+
+
+def test_composing_a_composed_discrete_policy_flattens_its_weights():
+    rng = np.random.default_rng(1)
+    qs = [rng.normal(size=(4, 2)) for _ in range(3)]
+    parts = [TabularPolicy(4, 2, 1.0, 0.9, q) for q in qs]
+    inner = compose_discrete(parts[:2])  # 0.5 / 0.5
+    outer = compose_discrete([inner, parts[2]], [1.0, 1.0])
+    assert outer.weights == [0.5, 0.5, 1.0]
+    np.testing.assert_allclose(outer.q.numpy(), 0.5 * qs[0] + 0.5 * qs[1] + qs[2], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- compatibility
+@pytest.mark.parametrize(
+    "field, other, label",
+    [
+        ("alpha", 10.0, "alpha differs"),
+        ("gamma", 0.99, "gamma differs"),
+        ("action", "discrete", "kind (continuous/discrete actions) differs"),
+        ("action_space", {"type": "Box", "shape": [3], "low": [-1] * 3, "high": [1] * 3}, "action space differs"),
+        ("observation_space", {"type": "Discrete", "n": 9}, "observation space differs"),
+    ],
+)
+def test_incompatible_compositions_are_refused_with_the_mismatch_named(field, other, label):
+    with pytest.raises(CsqlError) as e:
+        check_compatible([_card(), _card(**{field: other})], ["left@1", "up@2"])
+    msg = str(e.value)
+    assert label in msg and "left@1" in msg and "up@2" in msg
+    check_compatible([_card(), _card()], ["a", "b"])  # the same cards compose
+
+
+def test_ddpg_entries_are_refused():
+    with pytest.raises(CsqlError, match="ddpg"):
+        check_compatible([_card(), _card(algo="ddpg")], ["a", "b"])
+
+
+def test_cli_refuses_an_incompatible_pair_naming_the_entries(tmp_path):
+    reg = Registry(tmp_path / "reg")
+    for name, alpha in (("left", 1.0), ("hot", 3.0)):
+        pol = EnergyPolicy(2, 2, (8,), alpha, 0.9)
+        reg.save(name, pol, _card(alpha=alpha, task=name))
+    res = runner.invoke(_app(), ["compose", "left", "hot", "--registry", str(tmp_path / "reg")])
+    assert res.exit_code == 1
+    assert "alpha differs (1.0 in left@1, 3.0 in hot@1)" in res.output
+
+
+# --------------------------------------------------------------------------- continuous
+class QuadraticQ(nn.Module):
+    """Q(s, a) = -k (a - c)^2 for 1-D actions (a Gaussian EBM, truncated to [-1, 1])."""
+
+    def __init__(self, center: float, k: float):
+        super().__init__()
+        self.center, self.k = center, k
+
+    def forward(self, obs, act):
+        return -self.k * (act[..., 0] - self.center) ** 2
+
+
+def _moments_on_grid(q_fn, obs, alpha):
+    a = torch.linspace(-1, 1, 4001).reshape(1, -1, 1)
+    logp = q_fn(obs[:1], a)[0] / alpha
+    p = torch.softmax(logp, 0)
+    mean = (p * a[0, :, 0]).sum()
+    return float(mean), float(((p * (a[0, :, 0] - mean) ** 2).sum()).sqrt())
+
+
+def test_fitted_composed_sampler_matches_exp_q_sigma_over_alpha_on_a_toy_case():
+    torch.manual_seed(0)
+    alpha = 0.5
+    policy = ComposedPolicy(1, 1, [[8], [8]], [0.5, 0.5], alpha, 0.9, sampler_hidden=(32, 32))
+    policy.q = WeightedQSum([QuadraticQ(0.6, 4.0), QuadraticQ(-0.2, 4.0)], [0.5, 0.5])
+    states = np.linspace(-1, 1, 64, dtype=np.float32).reshape(-1, 1)
+    fit_composed_sampler(policy, states, steps=1500, batch=32, kernel_particles=16, lr=3e-3, squash_correction=False)
+    obs = torch.zeros(1, 1)
+    want_mean, want_std = _moments_on_grid(policy.q, obs, alpha)  # Q_Sigma = -4 (a - 0.2)^2 - const
+    assert abs(want_mean - 0.2) < 1e-3
+    with torch.no_grad():
+        a = policy.sample(obs, 8000, torch.Generator().manual_seed(1))[0, :, 0]
+    assert abs(float(a.mean()) - want_mean) < 0.05, (float(a.mean()), want_mean)
+    assert abs(float(a.std()) - want_std) < 0.25 * want_std, (float(a.std()), want_std)
+
+
+def test_continuous_lemma1_term_is_alpha_renyi_half_and_twice_the_gap_at_halves():
+    torch.manual_seed(0)
+    q1, q2 = EnergyPolicy(2, 2, (16,), 1.0, 0.9).q, EnergyPolicy(2, 2, (16,), 1.0, 0.9).q
+    with torch.no_grad():
+        for p in q2.parameters():
+            p.mul_(3.0)
+    obs = torch.randn(5, 2)
+    alpha = 0.7
+
+    def parts(o, a):
+        return torch.stack([q1(o, a), q2(o, a)])
+
+    gap, l1 = composition_steps_importance(parts, [0.5, 0.5], obs, alpha, 2, torch.Generator().manual_seed(3), 256)
+    d_half = renyi_half_importance(q1, q2, obs, alpha, 2, torch.Generator().manual_seed(3), 256)
+    np.testing.assert_allclose(l1.numpy(), alpha * d_half.detach().numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(l1.numpy(), 2 * gap.numpy(), rtol=1e-4, atol=1e-5)
+    assert (gap > 0).all()
+
+
+@pytest.mark.parametrize("terminated, want_c, want_d", [(0.0, 1.0, 1.0), (1.0, 0.0, 0.0)])
+def test_fitted_bound_iteration_reaches_the_known_fixed_point(terminated, want_c, want_d):
+    # step = 1 everywhere, gamma = 1/2: C = gamma (1 + C) = 1 and D = gamma (C + D) = 1; terminal: 0.
+    policy = ComposedPolicy(2, 2, [[8], [8]], [0.5, 0.5], 1.0, 0.5, sampler_hidden=(8,))
+    rng = np.random.default_rng(0)
+    n = 512
+    trans = {"obs": rng.uniform(-1, 1, (n, 2)), "act": rng.uniform(-1, 1, (n, 2)),
+             "next_obs": rng.uniform(-1, 1, (n, 2)), "terminated": np.full(n, terminated)}
+    net, diag = fit_bound_network(policy, trans, np.ones(n), 2 * np.ones(n), iterations=25, steps_per_iteration=40)
+    with torch.no_grad():
+        out = net(torch.as_tensor(trans["obs"][:64], dtype=torch.float32),
+                  torch.as_tensor(trans["act"][:64], dtype=torch.float32)).mean(0).numpy()
+    np.testing.assert_allclose(out, [want_c, 2 * want_c, want_d, 2 * want_d], atol=0.05)
+
+
+# --------------------------------------------------------------------------- registry round trip
+def test_composed_entries_round_trip_through_the_registry_and_load_alone(tmp_path):
+    torch.manual_seed(0)
+    reg = Registry(tmp_path / "reg")
+    a, b = EnergyPolicy(2, 2, (16,), 1.0, 0.9), EnergyPolicy(2, 2, (16, 16), 1.0, 0.9)
+    composed = compose([a, b], [0.25, 0.75], warm_start=0)
+    entry = reg.save("a+b", composed, _card(kind="composed", parents=[{"ref": "a@1"}, {"ref": "b@1"}]))
+    obs = torch.randn(4, 2)
+    acts = torch.rand(4, 3, 2) * 2 - 1
+    want_q = (0.25 * a.q(obs, acts) + 0.75 * b.q(obs, acts)).detach()
+    loaded, card = reg.load("a+b")
+    assert isinstance(loaded, ComposedPolicy) and card["kind"] == "composed" and loaded.weights == [0.25, 0.75]
+    torch.testing.assert_close(loaded.q_value(obs, acts), want_q)
+    torch.testing.assert_close(loaded.sampler(obs, torch.zeros(4, 2)), a.sampler(obs, torch.zeros(4, 2)))
+    # a fresh process, which has imported nothing but the registry, loads it from its folder alone
+    np.save(tmp_path / "obs.npy", obs.numpy())
+    code = (
+        "import numpy as np, torch; from composable_sql.policy_io import load_policy; "
+        f"p, _ = load_policy({str(entry.path)!r}); o = np.load({str(tmp_path / 'obs.npy')!r}); "
+        "print(p.act(o, deterministic=True).tolist())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    np.testing.assert_allclose(np.array(json.loads(out)), composed.act(obs.numpy(), deterministic=True), atol=1e-6)
+
+
+def test_composed_discrete_entry_round_trips(tmp_path):
+    reg = Registry(tmp_path / "reg")
+    rng = np.random.default_rng(2)
+    composed = compose_discrete([TabularPolicy(5, 3, 0.5, 0.9, rng.normal(size=(5, 3))) for _ in range(2)])
+    reg.save("d", composed, _card(action="discrete"))
+    loaded, _ = reg.load("d")
+    assert isinstance(loaded, ComposedTabularPolicy)
+    torch.testing.assert_close(loaded.q_parts, composed.q_parts)
+    torch.testing.assert_close(loaded.probs(np.arange(5)), composed.probs(np.arange(5)))
+
+
+# --------------------------------------------------------------------------- combined tasks
+def test_combined_task_reward_is_the_mean_of_the_declared_terms_and_success_the_conjunction():
+    combo = make_env("point-reach-left+point-reach-up")
+    left, up = make_env("point-reach-left"), make_env("point-reach-up")
+    o, _ = combo.reset(seed=3)
+    np.testing.assert_array_equal(o, left.reset(seed=3)[0])
+    up.reset(seed=3)
+    for a in ([-1.0, 1.0], [-1.0, 0.5], [0.3, -0.2]):
+        _, r, *_, info = combo.step(np.array(a, np.float32))
+        _, r_l, *_, i_l = left.step(np.array(a, np.float32))
+        _, r_u, *_, i_u = up.step(np.array(a, np.float32))
+        assert r == pytest.approx(0.5 * (r_l + r_u))
+        assert info["success"] == (i_l["success"] and i_u["success"])
+        assert set(info["reward_terms"]) == {"point-reach-left/x_distance", "point-reach-up/y_distance"}
+
+
+@pytest.mark.parametrize("name, message", [
+    ("multigoal+point-reach-left", "do not share dynamics"),
+    ("maze-two-routes+point-reach-left", "cannot be combined"),
+    ("point-reach-left+", "two or more tasks"),
+])
+def test_combined_tasks_refuse_what_cannot_be_combined(name, message):
+    with pytest.raises(CsqlError, match=message):
+        env = make_env(name)
+        env.reset(seed=0)
+
+
+# --------------------------------------------------------------------------- CLI end to end
+def _app():
+    from composable_sql.cli.main import app
+
+    return app
+
+
+def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
+    root = tmp_path / "reg"
+    monkeypatch.setenv("CSQL_REGISTRY", str(root))
+    tiny = [f"--set={s}" for s in TINY_SQL]
+    for task in ("point-reach-left", "point-reach-up"):
+        res = runner.invoke(_app(), ["train", "--task", task, "--steps", "300", "--eval-every", "300",
+                                     "--eval-episodes", "1", "--quiet", *tiny])
+        assert res.exit_code == 0, res.output
+    res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--fit-steps", "20",
+                                 "--bound-iterations", "2", "--eval-episodes", "2", "--warm-start", "point-reach-up"])
+    assert res.exit_code == 0, res.output
+    assert "point-reach-left+point-reach-up@1" in res.output and "reward units" in res.output
+    card = Registry(root).show("point-reach-left+point-reach-up")
+    assert card["kind"] == "composed" and card["weights"] == [0.5, 0.5]
+    assert [p["ref"] for p in card["parents"]] == ["point-reach-left@1", "point-reach-up@1"]
+    assert card["fit"]["steps"] == 20 and card["fit"]["warm_start"] == "point-reach-up@1"
+    b = card["bounds"]
+    assert b["available"] and b["units"] == "reward units" and b["weights_sum_to_one"]
+    assert b["global"]["c_lemma1"] == pytest.approx(2 * b["global"]["c_gap"], rel=1e-4)
+    assert card["metrics"]["task"] == "point-reach-left+point-reach-up"
+    res = runner.invoke(_app(), ["eval", "point-reach-left+point-reach-up", "--task",
+                                 "point-reach-left+point-reach-up", "--episodes", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["episodes"] == 2
+    # the plain sum: weights 1,1, stored as such, with the continuous-bound caveat on the card
+    res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--weights", "1,1", "--name",
+                                 "lu-sum", "--fit-steps", "5", "--bound-iterations", "1", "--eval-episodes", "0"])
+    assert res.exit_code == 0, res.output
+    card = Registry(root).show("lu-sum")
+    assert card["weights"] == [1.0, 1.0] and not card["bounds"]["weights_sum_to_one"]
