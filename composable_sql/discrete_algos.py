@@ -55,7 +55,8 @@ def _soft_dqn_train(spec, cfg, tcfg, env_fn, device, progress, checkpoint, resum
         checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
     )
     states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
-    return TrainOutput(learner.policy, result, states, cfg, tcfg)
+    transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
+    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
 
 
 register_algo(Algo("soft-q", SoftQConfig, "discrete", _tabular_train, "tabular soft Q-learning, softmax(Q/alpha)"))
