@@ -82,7 +82,6 @@ def train(
     act_dim = 1 if discrete else int(np.prod(env.action_space.shape))
     replay = ReplayBuffer(obs_dim, act_dim, replay_size, discrete)  # np.zeros: pages on touch
     rng = np.random.default_rng(cfg.seed)  # warm-up actions and replay sampling
-    env.action_space.seed(cfg.seed)
     device = getattr(learner, "device", torch.device("cpu"))
 
     result = TrainResult()
@@ -113,7 +112,9 @@ def train(
     while t < cfg.steps:
         # 1. act: uniform random during warm-up, then the learner's policy
         if t < cfg.warmup_steps:
-            action = env.action_space.sample() if discrete else rng.uniform(-1, 1, act_dim).astype(np.float32)
+            # from the checkpointed rng (not env.action_space's own), so a resume is exact
+            n_act = env.action_space.n if discrete else 0
+            action = int(rng.integers(n_act)) if discrete else rng.uniform(-1, 1, act_dim).astype(np.float32)
         else:
             action = learner.act(obs)
         next_obs, reward, terminated, truncated, info = env.step(action)
