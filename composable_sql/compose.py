@@ -33,7 +33,7 @@ from composable_sql.networks import QNetwork
 from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy
 from composable_sql.policy_io import register_policy_class
-from composable_sql.svgd import amortized_svgd_loss
+from composable_sql.svgd import energy_sampler_loss
 
 
 # --------------------------------------------------------------------------- weights and compatibility
@@ -257,24 +257,16 @@ def fit_composed_sampler(
         raise CsqlError("no replay states to fit the composed sampler on (the constituents stored none)")
     gen = torch.Generator(device=dev).manual_seed(seed)
     opt = torch.optim.Adam(policy.sampler.parameters(), lr=lr, fused=_fused(dev))
-    alpha = policy.alpha
-
-    def log_p(obs: Tensor) -> Callable[[Tensor], Tensor]:
-        def fn(a: Tensor) -> Tensor:
-            out = policy.q(obs, a) / alpha  # Q_Sigma / alpha, [B, Kf]
-            if squash_correction:
-                out = out + torch.log1p(-a.pow(2) + 1e-6).sum(-1)
-            return out
-
-        return fn
 
     result, t0 = FitResult(steps=0, wall_s=0.0), time.perf_counter()
     policy.train()
     for step in range(1, steps + 1):
         idx = torch.randint(0, obs_all.shape[0], (batch,), generator=gen, device=dev)
         obs = obs_all[idx]
-        particles = policy.sample(obs, kernel_particles, gen)  # [B, K, A]
-        loss, direction = amortized_svgd_loss(particles, log_p(obs), update_ratio, h_floor)
+        # Q_Sigma / alpha is the energy: policy.q is the weighted sum of the frozen constituents
+        loss, direction = energy_sampler_loss(
+            policy, obs, kernel_particles, gen, update_ratio, h_floor, squash_correction
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

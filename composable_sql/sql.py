@@ -16,7 +16,7 @@ from torch import Tensor
 from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
-from composable_sql.svgd import amortized_svgd_loss
+from composable_sql.svgd import energy_sampler_loss
 from composable_sql.temperature import FixedAlpha
 
 
@@ -107,17 +107,11 @@ class SoftQLearner:
     # -- sampler step -----------------------------------------------------------
     def sampler_loss(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Amortized SVGD surrogate on K particles per state. Returns (loss, direction)."""
-        cfg, pol = self.cfg, self.policy
-        particles = pol.sample(obs, cfg.kernel_particles, self.gen)  # [B, K, A]
-
-        def log_p(a: Tensor) -> Tensor:
-            # log p(a) = Q(s, a) / alpha (+ tanh log-Jacobian sum_d log(1 - a_d^2), reference choice)
-            out = pol.q(obs, a) / self.alpha
-            if cfg.squash_correction:
-                out = out + torch.log1p(-a.pow(2) + 1e-6).sum(-1)
-            return out
-
-        return amortized_svgd_loss(particles, log_p, cfg.kernel_update_ratio, cfg.bandwidth_floor)
+        cfg = self.cfg
+        return energy_sampler_loss(
+            self.policy, obs, cfg.kernel_particles, self.gen,
+            cfg.kernel_update_ratio, cfg.bandwidth_floor, cfg.squash_correction,
+        )
 
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         """One Q step and one sampler step; periodic target update."""

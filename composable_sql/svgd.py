@@ -74,21 +74,51 @@ def split_particles(particles: Tensor, update_ratio: float) -> tuple[Tensor, Ten
 
 
 def amortized_svgd_loss(
-    particles: Tensor,
+    sample: Callable[[Tensor], Tensor],
+    xi: Tensor,
     log_p: Callable[[Tensor], Tensor],
     update_ratio: float = 0.5,
     h_floor: float = 1e-3,
 ) -> tuple[Tensor, Tensor]:
     """The sampler's amortized SVGD step, as a loss (DESIGN §2).
 
-    particles: [B, K, D] = f_phi(xi; s), differentiable w.r.t. phi. log_p maps fixed
-    particles [B, Kf, D] to log p [B, Kf] (an unnormalised log density, e.g. Q/alpha).
-    The fixed set is detached and only supplies scores; the updated set carries the
-    gradient to phi. Returns (loss, direction [B, Ku, D]).
+    sample maps noise [B, k, D] to particles f_phi(xi; s) [B, k, D]; xi: [B, K, D].
+    log_p maps fixed particles [B, Kf, D] to log p [B, Kf] (unnormalised, e.g. Q/alpha).
+    The fixed set only supplies scores, so it is sampled without an autograd graph; the
+    updated set carries the gradient to phi. Returns (loss, direction [B, Ku, D]).
     """
-    fixed, updated = split_particles(particles, update_ratio)
-    fixed = fixed.detach().requires_grad_(True)
+    xi_fixed, xi_updated = split_particles(xi, update_ratio)
+    with torch.no_grad():
+        fixed = sample(xi_fixed)
+    updated = sample(xi_updated)
+    fixed.requires_grad_(True)
     (grad_log_p,) = torch.autograd.grad(log_p(fixed).sum(), fixed)
     direction = svgd_direction(fixed.detach(), grad_log_p, updated.detach(), h_floor)
     assert direction.shape == updated.shape, (direction.shape, updated.shape)
     return svgd_surrogate_loss(direction, updated), direction
+
+
+def energy_sampler_loss(
+    policy,
+    obs: Tensor,
+    n_particles: int,
+    generator: torch.Generator | None,
+    update_ratio: float = 0.5,
+    h_floor: float = 1e-3,
+    squash_correction: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Amortized SVGD of ``policy.sampler`` toward pi ∝ exp(policy.q / policy.alpha).
+
+    log p(a) = Q(s, a) / alpha (+ sum_d log(1 - a_d^2), the tanh log-Jacobian the
+    reference adds; ``squash_correction``). obs: [B, S]; K = n_particles per state.
+    Used by soft Q-learning and by the composed-policy sampler fit alike.
+    """
+    xi = policy.noise((obs.shape[0], n_particles), generator)
+
+    def log_p(a: Tensor) -> Tensor:
+        out = policy.q(obs, a) / policy.alpha
+        if squash_correction:
+            out = out + torch.log1p(-a.pow(2) + 1e-6).sum(-1)
+        return out
+
+    return amortized_svgd_loss(lambda z: policy.sampler(obs, z), xi, log_p, update_ratio, h_floor)

@@ -16,9 +16,9 @@ entering G, which terminates the episode.
 ``MazeEnv.mdp(alpha)`` gives the exact arrays (P[s, a, s'], R[s, a]) of this dynamics for
 ``composable_sql.soft_vi``. Task names: ``maze-two-routes``, ``maze-large`` (and
 ``-blocked`` variants that start in the changed layout), and ``maze:FILE`` for a
-user's maze file: importing this module makes the task registry's table resolve
-``maze:``-prefixed names on lookup (``_TaskTable``), so every command that takes
-``--task`` loads maze files with no extra option.
+user's maze file: importing this module registers a resolver for those names
+(``registry.register_resolver``), so every command that takes ``--task`` loads maze
+files with no extra option.
 """
 
 from __future__ import annotations
@@ -34,8 +34,7 @@ import numpy as np
 from gymnasium import spaces
 
 from composable_sql.errors import CsqlError
-from composable_sql.tasks import registry
-from composable_sql.tasks.registry import TaskSpec, register_task
+from composable_sql.tasks.registry import TaskSpec, register_resolver, register_task
 
 MAZE_DIR = Path(__file__).parent / "mazes"
 MAZE_PREFIX = "maze:"
@@ -408,14 +407,11 @@ def file_maze_spec(path: str) -> TaskSpec:
     )
 
 
-class _TaskTable(dict):
-    """The task registry's table, resolving ``maze:FILE`` names on lookup (not cached,
-    so an edited file is re-read; not registered with gymnasium, since paths are not ids)."""
-
-    def __missing__(self, name):
-        if isinstance(name, str) and name.startswith(MAZE_PREFIX) and len(name) > len(MAZE_PREFIX):
-            return file_maze_spec(name[len(MAZE_PREFIX):])
-        raise KeyError(name)
+def _resolve_maze_file(name: str) -> TaskSpec | None:
+    """``maze:FILE`` names: a user's maze, read on every lookup (not registered with gymnasium)."""
+    if name.startswith(MAZE_PREFIX) and len(name) > len(MAZE_PREFIX):
+        return file_maze_spec(name[len(MAZE_PREFIX):])
+    return None
 
 
 _MAZE_DEFAULTS = dict(
@@ -426,8 +422,7 @@ _MAZE_DEFAULTS = dict(
     train_overrides={"warmup_steps": 1000, "learning_starts": 500, "eval_every": 2000, "eval_episodes": 20},
 )
 
-if not isinstance(registry._TASKS, _TaskTable):
-    registry._TASKS = _TaskTable(registry._TASKS)
+register_resolver(_resolve_maze_file)
 
 for _name, _file, _horizon, _desc in (
     ("maze-two-routes", "two_routes", 30, "maze, a short and a long route to G (change: short route walled)"),

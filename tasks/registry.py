@@ -41,6 +41,16 @@ class TaskSpec:
 
 
 _TASKS: dict[str, TaskSpec] = {}
+_RESOLVERS: list[Callable[[str], TaskSpec | None]] = []
+
+
+def register_resolver(resolver: Callable[[str], TaskSpec | None]) -> None:
+    """Add a resolver for names that are not registered (``maze:FILE``, ``a+b``).
+
+    A resolver returns a spec for names it understands and None otherwise; specs it
+    builds are not cached (an edited maze file is re-read) nor registered with gymnasium.
+    """
+    _RESOLVERS.append(resolver)
 
 
 def register_task(spec: TaskSpec) -> TaskSpec:
@@ -58,16 +68,25 @@ def task_names() -> list[str]:
 
 def get_task(name: str) -> TaskSpec:
     """The spec of a task, or a CsqlError that lists the known names."""
-    try:
+    if name in _TASKS:
         return _TASKS[name]
-    except KeyError:
-        if "+" in name:  # a combined task a+b (composable_sql.tasks.combined)
-            from composable_sql.tasks.combined import combined_spec
+    for resolver in _RESOLVERS:
+        spec = resolver(name)
+        if spec is not None:
+            return spec
+    raise CsqlError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
 
-            return combined_spec(name, get_task)
-        raise CsqlError(
-            f"unknown task {name!r}; known tasks: {', '.join(task_names())}"
-        ) from None
+
+def _combined(name: str) -> TaskSpec | None:
+    """a+b: the combined task of registered tasks (composable_sql.tasks.combined)."""
+    if "+" not in name:
+        return None
+    from composable_sql.tasks.combined import combined_spec
+
+    return combined_spec(name, get_task)
+
+
+register_resolver(_combined)
 
 
 def make_env(name: str, **kwargs: Any) -> gym.Env:

@@ -57,7 +57,7 @@ def fit_sampler(log_p, steps=1000, k=32, seed=0):
     obs = torch.zeros(16, 1)
     for _ in range(steps):
         xi = torch.randn(16, k, 1, generator=gen)
-        loss, _ = amortized_svgd_loss(sampler(obs, xi), lambda a: log_p(a[..., 0]))
+        loss, _ = amortized_svgd_loss(lambda z: sampler(obs, z), xi, lambda a: log_p(a[..., 0]))
         opt.zero_grad()
         loss.backward()
         opt.step()
