@@ -152,9 +152,10 @@ def time_sb3_loop(n: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--updates", type=int, default=1500)
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; the median is reported")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile'd networks")
+    ap.add_argument("--name", default="throughput", help="results file stem (bench/results/<name>.json/.png)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     try:
@@ -184,7 +185,9 @@ def main() -> None:
         if have_sb3:
             runs["sb3_sac_loop"].append(time_sb3_loop(args.updates // 2))
         print(f"repeat {rep}: " + ", ".join(f"{k} {v[-1]:.0f}/s" for k, v in runs.items() if v))
-    best = {k: max(v) for k, v in runs.items() if v}
+    # headline: the median over interleaved repeats (the best is kept too; both in the JSON)
+    best = {k: float(np.median(v)) for k, v in runs.items() if v}
+    peak = {k: max(v) for k, v in runs.items() if v}
     sql = best["sql_default"]
     payload = {
         "benchmark": "throughput",
@@ -205,10 +208,12 @@ def main() -> None:
             "for-loop Adam instead of fused": round(best["sql_unfused"], 1),
             **({"torch.compile of the networks": round(best["sql_compiled"], 1)} if "sql_compiled" in best else {}),
         },
+        "statistic": "median over interleaved repeats",
+        "best_of_repeats": {k: round(v, 1) for k, v in peak.items()},
         "all_repeats": runs,
     }
-    path = write_json("throughput", payload)
-    plot(payload, RESULTS / "throughput.png")
+    path = write_json(args.name, payload)
+    plot(payload, RESULTS / f"{args.name}.png")
     print(f"wrote {path}: SQL {payload['sql_updates_per_s']} updates/s, SB3 SAC {payload['sb3_sac_updates_per_s']}, "
           f"ratio {payload['ratio']}")
 
