@@ -113,6 +113,7 @@ def plot_discrete(policy, env, output: str | Path, episodes: int = 100, seed: in
 
 def solve(
     task: Annotated[str, typer.Option(help="Maze task (maze-* or maze:FILE).")] = "maze-two-routes",
+    maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     alpha: Annotated[float | None, typer.Option(help="Temperature (default: the task's; 0 = hard optimum).")] = None,
     gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.99,
     output: Annotated[
@@ -123,7 +124,9 @@ def solve(
 ):
     """Exact soft value iteration on a maze: print (or save) the soft-optimal policy."""
     from composable_sql.soft_vi import soft_value_iteration
+    from composable_sql.tasks.maze import task_with_maze
 
+    task = task_with_maze(task, maze)
     spec, env = _maze_env(task)
     alpha = spec.default_alpha if alpha is None else alpha
     if not alpha >= 0:

@@ -52,6 +52,13 @@ def cli_errors(fn):
     return wrapper
 
 
+def _task_name(task: str, maze: Path | None) -> str:
+    """--maze FILE stands for --task maze:FILE."""
+    from composable_sql.tasks.maze import task_with_maze
+
+    return task_with_maze(task, maze)
+
+
 def _threads(n: int) -> None:
     if n < 0:
         raise CsqlError(f"--threads must be >= 0 (got {n})")
@@ -83,6 +90,7 @@ def _load(path: Path, device: str = "cpu"):
 @cli_errors
 def train(
     task: Annotated[str, typer.Option(help="Task name (see `csql tasks`).")] = "multigoal",
+    maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     algo: Annotated[str, typer.Option(help="Learner: sql | ddpg (discrete tasks: see `csql tasks`).")] = "sql",
     steps: Annotated[int | None, typer.Option(help="Env steps (default: the task's suggestion).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
@@ -117,6 +125,7 @@ def train(
     from composable_sql.progress import training_progress
     from composable_sql.tasks import get_task, make_env
 
+    task = _task_name(task, maze)
     _threads(threads)
     spec = get_task(task)
     if reward_scale is not None:
@@ -189,6 +198,7 @@ def _print_metrics(metrics: dict, title: str) -> None:
 def eval_cmd(
     path: Annotated[Path, typer.Argument(help="Policy folder, .pt file, or registry entry (name or name@v).")],
     task: Annotated[str, typer.Option(help="Task to evaluate on.")] = "multigoal",
+    maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 100,
     seed: Annotated[int, typer.Option(help="Evaluation seed.")] = 0,
     deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
@@ -200,6 +210,7 @@ def eval_cmd(
     from composable_sql.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
+    task = _task_name(task, maze)
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
     spec = get_task(task)
@@ -220,6 +231,7 @@ def eval_cmd(
 def plot(
     path: Annotated[Path, typer.Argument(help="Policy folder, .pt file, or registry entry (name or name@v).")],
     task: Annotated[str, typer.Option(help="Task the policy was trained on.")] = "multigoal",
+    maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write.")] = Path("plot.png"),
     seed: Annotated[int, typer.Option(help="Seed of the plotted rollouts.")] = 0,
     episodes: Annotated[int, typer.Option(help="Trajectories to draw.")] = 100,
@@ -228,6 +240,7 @@ def plot(
     from composable_sql.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
+    task = _task_name(task, maze)
     spec = get_task(task)
     if output.suffix.lower() != ".png":
         raise CsqlError(f"-o must name a .png file (got {output})")

@@ -407,6 +407,15 @@ def file_maze_spec(path: str) -> TaskSpec:
     )
 
 
+def task_with_maze(task: str, maze: Path | None) -> str:
+    """The task name a command's ``--maze FILE`` option stands for (``maze:FILE``)."""
+    if maze is None:
+        return task
+    if not Path(maze).is_file():
+        raise CsqlError(f"no maze file at {maze}")
+    return f"{MAZE_PREFIX}{maze}"
+
+
 def _resolve_maze_file(name: str) -> TaskSpec | None:
     """``maze:FILE`` names: a user's maze, read on every lookup (not registered with gymnasium)."""
     if name.startswith(MAZE_PREFIX) and len(name) > len(MAZE_PREFIX):

@@ -91,3 +91,20 @@ def test_train_refuses_to_overwrite_an_existing_folder(trained):
     res = runner.invoke(app, ["train", "--steps", "10", "--out", str(trained), *TINY])
     assert res.exit_code == 1 and "already exists" in res.stderr
     assert (trained / "card.json").read_text() == before
+
+
+def test_maze_option_loads_a_users_maze_file(tmp_path):
+    maze = tmp_path / "corridor.txt"
+    maze.write_text("#####\n#S.G#\n#####\n")
+    res = runner.invoke(app, ["solve", "--maze", str(maze)])
+    assert res.exit_code == 0, res.output
+    assert "right 0.99" in res.stdout  # the soft-optimal first move in a corridor to the right
+    out = tmp_path / "pol"
+    res = runner.invoke(app, ["train", "--maze", str(maze), "--algo", "soft-q", "--steps", "300", "--out", str(out),
+                              "--quiet"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["eval", str(out), "--maze", str(maze), "--episodes", "3", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["episodes"] == 3
+    res = runner.invoke(app, ["solve", "--maze", str(tmp_path / "missing.txt")])
+    assert res.exit_code == 1 and res.stderr.strip() == f"error: no maze file at {tmp_path / 'missing.txt'}"
