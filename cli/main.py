@@ -155,13 +155,14 @@ def train(
     elif entry_name is not None or registry is not None:
         raise CsqlError("--name and --registry make a registry entry; they do not apply with --out")
     loop = {k: v for k, v in loop_opts.items() if v}
-    _, _, _, tcfg, _ = prepare(task, algo, steps, seed, alpha, set_, loop, device)  # fail before the bar
+    run_args = (task, algo, steps, seed, alpha, set_, loop, device)
+    _, _, _, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
     n_steps = tcfg.steps
     if quiet:
-        result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, None, checkpoint, resume)
+        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume)
     else:
         with training_progress(n_steps, f"{algo} {task}") as bar:
-            result = train_on_task(task, algo, steps, seed, alpha, set_, loop, device, bar, checkpoint, resume)
+            result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, make_env(task), result, algo, command)
     if reg is None:

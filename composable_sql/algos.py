@@ -71,6 +71,17 @@ def resolve_device(device: str) -> str:
     return str(dev)
 
 
+def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress, checkpoint, resume, meta):
+    """Run the shared replay loop for a built learner and keep the bounded replay samples."""
+    result, replay = train(
+        learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
+        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
+    )
+    states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
+    transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
+    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
+
+
 def _continuous_train(
     learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta
 ) -> TrainOutput:
@@ -80,13 +91,7 @@ def _continuous_train(
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     learner = learner_cls(obs_dim, act_dim, cfg, device, tcfg.seed)
-    result, replay = train(
-        learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
-        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
-    )
-    states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
-    transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
-    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
+    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta)
 
 
 def _sql_train(*args, **kwargs) -> TrainOutput:
@@ -154,24 +159,17 @@ def prepare(
     return spec, algo_obj, cfg, tcfg, resolve_device(device)
 
 
-def train_on_task(
-    task: str,
-    algo: str = "sql",
-    steps: int | None = None,
-    seed: int = 0,
-    alpha: float | None = None,
-    overrides: list[str] | None = None,
-    train_overrides: dict | None = None,
-    device: str = "cpu",
-    progress=None,
-    checkpoint=None,
-    resume=None,
-) -> TrainOutput:
-    """Train ``algo`` on the named task with its defaults; the library's main job."""
+def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint=None, resume=None,
+                  **kwargs) -> TrainOutput:
+    """Train ``algo`` on the named task with its defaults; the library's main job.
+
+    Takes ``prepare``'s arguments (steps, seed, alpha, overrides, train_overrides, device),
+    plus a progress callback and checkpoint/resume paths.
+    """
     from composable_sql.tasks import make_env
 
-    spec, algo_obj, cfg, tcfg, device = prepare(task, algo, steps, seed, alpha, overrides, train_overrides, device)
-    meta = {"task": task, "algo": algo, "seed": seed, "config": asdict(cfg)}
+    spec, algo_obj, cfg, tcfg, device = prepare(task, algo, *args, **kwargs)
+    meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg)}
     return algo_obj.train_fn(
         spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta
     )

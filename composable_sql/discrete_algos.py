@@ -9,11 +9,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from composable_sql.algos import Algo, TrainOutput, register_algo
+from composable_sql.algos import Algo, TrainOutput, register_algo, train_replay_learner
 from composable_sql.errors import CsqlError
 from composable_sql.soft_dqn import SoftDQNConfig, SoftDQNLearner
 from composable_sql.tabular import QLearningConfig, SoftQConfig, TabularLearner, train_tabular
-from composable_sql.training import train
 
 
 def _discrete_sizes(env: gym.Env, spec) -> tuple[int, int]:
@@ -50,13 +49,7 @@ def _soft_dqn_train(spec, cfg, tcfg, env_fn, device, progress, checkpoint, resum
     if not cfg.gamma < 1 or not cfg.alpha > 0 or not cfg.hidden:
         raise CsqlError(f"soft-dqn needs 0 < alpha, gamma < 1 and a hidden layer (got {cfg})")
     learner = SoftDQNLearner(n_states, n_actions, height, width, cfg, device, tcfg.seed)
-    result, replay = train(
-        learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
-        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
-    )
-    states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
-    transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
-    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
+    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta)
 
 
 register_algo(Algo("soft-q", SoftQConfig, "discrete", _tabular_train, "tabular soft Q-learning, softmax(Q/alpha)"))
