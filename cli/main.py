@@ -68,15 +68,6 @@ def _threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def _default_out(task: str, algo: str, seed: int) -> Path:
-    base = Path("runs") / f"{task.replace('/', '_')}-{algo}-seed{seed}"
-    out, i = base, 1
-    while out.exists():
-        i += 1
-        out = base.with_name(f"{base.name}-{i}")
-    return out
-
-
 def _load(path: Path, device: str = "cpu"):
     """A policy folder, a .pt export, or a registry ref (name or name@v, default registry)."""
     from composable_sql.algos import resolve_device
@@ -154,9 +145,17 @@ def train(
         entry_name = validate_name(entry_name) if entry_name else entry_name_for_task(task)
     elif entry_name is not None or registry is not None:
         raise CsqlError("--name and --registry make a registry entry; they do not apply with --out")
-    loop = {k: v for k, v in loop_opts.items() if v}
+    if eval_episodes is not None and eval_episodes < 1:
+        raise CsqlError(f"--eval-episodes must be >= 1 (got {eval_episodes})")
+    loop = {k: v for k, v in loop_opts.items() if v is not None}
     run_args = (task, algo, steps, seed, alpha, set_, loop, device)
     _, _, _, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
+    if tcfg.steps <= tcfg.learning_starts:
+        err_console.print(
+            f"[yellow]warning:[/yellow] --steps {tcfg.steps} <= learning_starts {tcfg.learning_starts}: no gradient "
+            "update will happen (lower it with --set learning_starts=N --set warmup_steps=N)",
+            highlight=False, soft_wrap=True,
+        )
     n_steps = tcfg.steps
     if quiet:
         result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume)

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from composable_sql.config_docs import apply_overrides
+from composable_sql.config_docs import apply_overrides, validate_config
 from composable_sql.ddpg import DDPGConfig, DDPGLearner
 from composable_sql.errors import CsqlError
 from composable_sql.sql import SoftQLearner, SQLConfig
@@ -66,6 +66,8 @@ def resolve_device(device: str) -> str:
         raise CsqlError(f"unknown device {device!r}; use cpu or cuda[:N]") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise CsqlError("--device cuda requested but no CUDA device is available to torch")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise CsqlError(f"--device {device}: torch sees {torch.cuda.device_count()} CUDA device(s)")
     if dev.type not in ("cpu", "cuda", "mps"):
         raise CsqlError(f"unsupported device {device!r}; use cpu or cuda[:N]")
     return str(dev)
@@ -116,12 +118,18 @@ def build_configs(
     train_overrides: dict | None = None,
 ):
     """Learner and loop configs: dataclass defaults < task overrides < user values."""
+    if seed < 0:
+        raise CsqlError(f"--seed must be >= 0 (got {seed})")
     cfg = algo.config_cls()
     fields = {f for f in asdict(cfg)}
+    loop_fields = set(asdict(TrainConfig())) - {"steps", "seed"}
     task_vals = {k: v for k, v in spec.learner_overrides.items() if k in fields}
     if "alpha" in fields:
         task_vals.setdefault("alpha", spec.default_alpha)
-    cfg = apply_overrides(cfg, task_vals, overrides)
+    # --set key=value goes to the learner's config, or to the loop's for loop fields
+    learner_sets = [o for o in overrides or [] if o.split("=", 1)[0].strip().replace("-", "_") not in loop_fields]
+    loop_sets = [o for o in overrides or [] if o not in learner_sets]
+    cfg = apply_overrides(cfg, task_vals, learner_sets)
     if alpha is not None:
         if "alpha" not in fields:
             raise CsqlError(f"algo {algo.name!r} has no alpha")
@@ -130,8 +138,11 @@ def build_configs(
         raise CsqlError(f"alpha must be > 0 (got {cfg.alpha})")
     tcfg = TrainConfig(steps=spec.default_steps if steps is None else steps, seed=seed)
     tcfg = replace(tcfg, **{**spec.train_overrides, **(train_overrides or {})})
+    tcfg = apply_overrides(tcfg, None, loop_sets)
     if tcfg.steps <= 0:
         raise CsqlError(f"--steps must be a positive number of env steps (got {tcfg.steps})")
+    validate_config(cfg)
+    validate_config(tcfg)
     return cfg, tcfg
 
 

@@ -70,12 +70,15 @@ def check_compatible(cards: Sequence[dict], names: Sequence[str] | None = None) 
 
     cards: the constituents' registry cards; names: how to call them in the message (default
     the card's ``name`` or its position). Raises a CsqlError naming the field, both values and
-    both entries; also refuses DDPG entries (their Q is a hard Q, not a soft one).
+    both entries; also refuses DDPG and hard Q-learning entries (alpha 0: a hard Q, not a soft one).
     """
     names = list(names) if names is not None else [str(c.get("name", f"#{i + 1}")) for i, c in enumerate(cards)]
     for name, card in zip(names, cards, strict=True):
-        if card.get("algo") == "ddpg":
-            raise CsqlError(f"cannot compose {name}: it was trained with ddpg, whose Q is not a soft Q-function")
+        if card.get("algo") in ("ddpg", "q-learning") or not float(card.get("alpha") or 0.0) > 0:
+            raise CsqlError(
+                f"cannot compose {name}: it was trained with {card.get('algo')} (alpha {card.get('alpha')}), "
+                "whose Q is not a soft Q-function"
+            )
         for key in COMPATIBLE_FIELDS:
             if card.get(key) is None:
                 raise CsqlError(f"cannot compose {name}: its card has no {key}")

@@ -134,7 +134,7 @@ def compose_entry(
                     "kernel_particles": kernel_particles, "lr": lr, "states": 0 if states is None else len(states),
                     "warm_start": None if warm_start is None else parents[warm_start].ref, "curve": fit.curve}
         bound = continuous_bound_report(policy, parents, states, task, seed, bound_iterations) if bounds else None
-    metrics = evaluate_on(policy, task, eval_episodes, seed) if task and eval_episodes > 0 else {}
+    metrics = evaluate_on(policy, task, eval_episodes, seed, w) if task and eval_episodes > 0 else {}
     card = {
         "kind": "composed",
         "action": cards[0]["action"],
@@ -239,14 +239,19 @@ def _exact_model(task: str | None, alpha: float):
     return P, int(obs)
 
 
-def evaluate_on(policy, task: str, episodes: int, seed: int) -> dict:
-    """Roll ``policy`` out on ``task`` (its metrics, plus the task name)."""
+def evaluate_on(policy, task: str, episodes: int, seed: int, weights=None) -> dict:
+    """Roll ``policy`` out on ``task`` (its metrics, plus the task name).
+
+    weights: the composition's weights, so a combined task ``a+b`` is evaluated on the reward
+    that was composed, sum_i w_i r_i (the task's own default is the mean).
+    """
     from composable_sql.evaluation import rollout, summarize
     from composable_sql.tasks import get_task, make_env
 
     spec = get_task(task)
-    m = summarize(rollout(policy, make_env(task), episodes, seed), spec.metrics)
-    return {"task": task, **m}
+    env = make_env(task, weights=list(weights)) if weights is not None and "+" in task else make_env(task)
+    m = summarize(rollout(policy, env, episodes, seed), spec.metrics)
+    return {"task": task, "reward_weights": None if weights is None else list(map(float, weights)), **m}
 
 
 def _stats(x: np.ndarray) -> dict:

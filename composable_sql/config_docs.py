@@ -60,3 +60,46 @@ def apply_overrides(cfg, pairs: dict[str, object] | None = None, strings: list[s
             raise CsqlError(f"--set {key}: unknown field; fields are {', '.join(names)}")
         updates[key] = _coerce(value.strip(), hints[key], key)
     return dataclasses.replace(cfg, **updates)
+
+
+def _check(ok: bool, key: str, value, want: str) -> None:
+    if not ok:
+        raise CsqlError(f"config {key}={value!r}: must be {want}")
+
+
+POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
+                 "eval_episodes", "fourier")
+NONNEGATIVE_INTS = ("warmup_steps", "learning_starts", "eval_every", "checkpoint_every", "state_sample", "seed")
+POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor")
+UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
+
+
+def validate_config(cfg) -> None:
+    """Refuse values a learner or loop cannot run with, naming the field (one-line CsqlError)."""
+    import math
+
+    for key, value in dataclasses.asdict(cfg).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            _check(False, key, value, "finite")
+        if key in POSITIVE_INTS:
+            _check(value >= 1, key, value, ">= 1")
+        elif key in NONNEGATIVE_INTS:
+            _check(value >= 0, key, value, ">= 0")
+        elif key in POSITIVE_FLOATS:
+            _check(value > 0, key, value, "> 0")
+        elif key in UNIT_INTERVAL:
+            _check(0 < value <= 1, key, value, "in (0, 1]")
+        elif key == "gamma":
+            _check(0 <= value < 1, key, value, "in [0, 1)")
+        elif key == "kernel_particles":
+            _check(value >= 2, key, value, ">= 2 (a fixed and an updated particle)")
+        elif key == "kernel_update_ratio":
+            _check(0 < value < 1, key, value, "in (0, 1)")
+        elif key == "hidden":
+            _check(len(value) >= 1 and all(h >= 1 for h in value), key, value, "one or more positive layer sizes")
+        elif key == "value_proposal":
+            _check(value in ("uniform", "sampler"), key, value, "'uniform' or 'sampler'")
+        elif key == "epsilon":
+            _check(0 <= value <= 1, key, value, "in [0, 1]")
+        elif key == "grad_clip":
+            _check(value >= 0, key, value, ">= 0 (0: no clipping)")

@@ -9,6 +9,7 @@ safetensors) through ``policy_io``; the card says ``action: discrete``.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
@@ -41,7 +42,7 @@ class DiscreteEnergyPolicy(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return next(iter(self.state_dict().values())).device
+        return next(itertools.chain(self.parameters(), self.buffers())).device  # cheap: per env step
 
     def q_values(self, cells: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError

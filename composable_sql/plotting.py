@@ -46,13 +46,14 @@ def plot_multigoal(policy, env, output: str | Path, episodes: int = 100, seed: i
         ax.plot(*s, "k*", ms=10)
 
     grid = np.linspace(-1, 1, 81, dtype=np.float32)
-    ax_grid = torch.as_tensor(np.stack(np.meshgrid(grid, grid), -1).reshape(1, -1, 2))
-    gen = torch.Generator().manual_seed(seed)
+    dev = policy.device
+    ax_grid = torch.as_tensor(np.stack(np.meshgrid(grid, grid), -1).reshape(1, -1, 2), device=dev)
+    gen = torch.Generator(device=dev).manual_seed(seed)
     with torch.no_grad():
         for ax, s in zip(axes[1:], Q_STATES, strict=True):
-            obs = torch.tensor([s], dtype=torch.float32)
-            q = policy.q_value(obs, ax_grid).reshape(len(grid), len(grid)).numpy()
-            parts = policy.sample(obs, 100, gen)[0].numpy()
+            obs = torch.tensor([s], dtype=torch.float32, device=dev)
+            q = policy.q_value(obs, ax_grid).reshape(len(grid), len(grid)).cpu().numpy()
+            parts = policy.sample(obs, 100, gen)[0].cpu().numpy()
             cs = ax.contourf(grid, grid, q, levels=30, cmap="viridis")
             fig.colorbar(cs, ax=ax, fraction=0.046)
             ax.scatter(parts[:, 0], parts[:, 1], s=6, c="red", alpha=0.8)

@@ -217,9 +217,14 @@ def _load_checkpoint(path, meta) -> dict:
         saved = json.loads(state["meta"])
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
         for key in sorted(set(saved) | set(want)):
-            if saved.get(key) != want.get(key):
-                raise CsqlError(
-                    f"checkpoint was made with {key}={saved.get(key)!r}, this run has {want.get(key)!r}"
-                )
+            a, b = saved.get(key), want.get(key)
+            if isinstance(a, dict) and isinstance(b, dict):  # name the config field that differs
+                diff = next((k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)), None)
+                if diff is not None:
+                    raise CsqlError(
+                        f"checkpoint was made with {key}.{diff}={a.get(diff)!r}, this run has {b.get(diff)!r}"
+                    )
+            elif a != b:
+                raise CsqlError(f"checkpoint was made with {key}={a!r}, this run has {b!r}")
     return state
 

@@ -64,6 +64,18 @@ def test_help_works_for_every_command(cmd):
         (["eval", "/no/such/policy"], "no policy folder at /no/such/policy"),
         (["plot", "/no/such/policy"], "no policy folder"),
         (["train", "--resume", "/no/such.pt"], "no checkpoint at /no/such.pt"),
+        (["train", "--seed", "-1"], "--seed must be >= 0"),
+        (["train", "--eval-episodes", "0"], "--eval-episodes must be >= 1"),
+        (["train", "--set", "batch_size=0"], "config batch_size=0: must be >= 1"),
+        (["train", "--set", "gamma=1.5"], "config gamma=1.5: must be in [0, 1)"),
+        (["train", "--set", "kernel_particles=1"], "config kernel_particles=1: must be >= 2"),
+        (["train", "--set", "value_particles=0"], "config value_particles=0"),
+        (["train", "--set", "target_update_interval=0"], "config target_update_interval=0"),
+        (["train", "--set", "value_proposal=foo"], "'uniform' or 'sampler'"),
+        (["train", "--set", "kernel_update_ratio=2"], "config kernel_update_ratio=2.0"),
+        (["train", "--set", "hidden=-3"], "config hidden=(-3,)"),
+        (["train", "--set", "alpha=inf"], "config alpha=inf: must be finite"),
+        (["train", "--set", "warmup_steps=-1"], "config warmup_steps=-1: must be >= 0"),
     ],
 )
 def test_bad_arguments_give_one_line_error_and_nonzero_exit(args, message):
@@ -91,6 +103,18 @@ def test_train_refuses_to_overwrite_an_existing_folder(trained):
     res = runner.invoke(app, ["train", "--steps", "10", "--out", str(trained), *TINY])
     assert res.exit_code == 1 and "already exists" in res.stderr
     assert (trained / "card.json").read_text() == before
+
+
+def test_loop_fields_can_be_set_and_short_runs_warn(tmp_path):
+    out = tmp_path / "short"
+    res = runner.invoke(app, ["train", "--steps", "40", "--out", str(out), "--quiet", "--eval-episodes", "1", *TINY])
+    assert res.exit_code == 0 and "warning: --steps 40 <= learning_starts 1000" in res.stderr
+    out2 = tmp_path / "short2"
+    res = runner.invoke(app, ["train", "--steps", "40", "--out", str(out2), "--quiet", "--eval-episodes", "1",
+                              "--set", "learning_starts=20", "--set", "warmup_steps=20", *TINY])
+    assert res.exit_code == 0 and "warning" not in res.stderr
+    card = json.loads((out2 / "card.json").read_text())
+    assert card["config"]["train"]["learning_starts"] == 20 and card["config"]["train"]["warmup_steps"] == 20
 
 
 def test_maze_option_loads_a_users_maze_file(tmp_path):

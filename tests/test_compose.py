@@ -93,6 +93,13 @@ def test_ddpg_entries_are_refused():
         check_compatible([_card(), _card(algo="ddpg")], ["a", "b"])
 
 
+def test_hard_q_learning_entries_are_refused():
+    with pytest.raises(CsqlError, match="b: it was trained with q-learning"):
+        check_compatible([_card(), _card(algo="q-learning")], ["a", "b"])
+    with pytest.raises(CsqlError, match="not a soft Q-function"):
+        check_compatible([_card(alpha=0.0), _card(alpha=0.0)], ["a", "b"])
+
+
 def test_cli_refuses_an_incompatible_pair_naming_the_entries(tmp_path):
     reg = Registry(tmp_path / "reg")
     for name, alpha in (("left", 1.0), ("hot", 3.0)):
