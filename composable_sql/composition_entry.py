@@ -58,8 +58,13 @@ def load_parent(ref: str, registry, device: str = "cpu") -> Parent:
     """Load ``ref`` (policy folder, ``.pt`` export or registry ``name[@v]``) with its stored samples."""
     from composable_sql.registry import load_any
 
-    policy, card = load_any(ref, registry, device)
     p = Path(ref).expanduser()
+    if p.is_file() and p.suffix == ".pt":  # an export carries its samples too
+        from composable_sql.policy_pt import policy_from_pt
+
+        policy, card, states, transitions = policy_from_pt(p)
+        return Parent(ref, policy.to(device), card, states, transitions)
+    policy, card = load_any(ref, registry, device)
     folder = p if p.is_dir() else None
     if folder is None and not p.is_file():
         folder = registry.resolve(ref)

@@ -280,3 +280,12 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     card = Registry(root).show("lu-sum")
     assert card["weights"] == [1.0, 1.0] and not card["bounds"]["weights_sum_to_one"]
+    # .pt exports carry their replay samples: composing exports fits and bounds like entries do
+    for name in ("point-reach-left", "point-reach-up"):
+        assert runner.invoke(_app(), ["registry", "export", name, "-o", str(tmp_path / f"{name}.pt")]).exit_code == 0
+    res = runner.invoke(_app(), ["compose", str(tmp_path / "point-reach-left.pt"), str(tmp_path / "point-reach-up.pt"),
+                                 "--name", "from-pt", "--fit-steps", "5", "--bound-iterations", "1",
+                                 "--eval-episodes", "0"])
+    assert res.exit_code == 0, res.output
+    card = Registry(root).show("from-pt")
+    assert card["fit"]["states"] > 0 and card["bounds"]["available"]
