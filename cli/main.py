@@ -149,8 +149,8 @@ def train(
         raise CsqlError(f"--eval-episodes must be >= 1 (got {eval_episodes})")
     loop = {k: v for k, v in loop_opts.items() if v is not None}
     run_args = (task, algo, steps, seed, alpha, set_, loop, device)
-    _, _, _, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
-    if tcfg.steps <= tcfg.learning_starts:
+    _, algo_obj, _, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
+    if algo_obj.replay and tcfg.steps <= tcfg.learning_starts:
         err_console.print(
             f"[yellow]warning:[/yellow] --steps {tcfg.steps} <= learning_starts {tcfg.learning_starts}: no gradient "
             "update will happen (lower it with --set learning_starts=N --set warmup_steps=N)",

@@ -42,6 +42,8 @@ class Algo:
     action: str  # 'continuous' or 'discrete'
     train_fn: TrainFn
     description: str = ""
+    replay: bool = True
+    """Learns from a replay buffer (so ``learning_starts`` applies)."""
 
 
 ALGOS: dict[str, Algo] = {}

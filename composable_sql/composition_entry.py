@@ -189,10 +189,15 @@ def continuous_bound_report(
     if not have:
         return {"units": "reward units", "available": False,
                 "reason": "the parents store no transition sample (train them with csql train to get one)"}
+    missing = [p.ref for p in parents if p.transitions is None]
     trans = {k: np.concatenate([np.asarray(t[k]) for t in have]) for k in ("obs", "act", "next_obs", "terminated")}
     s0 = start_states(task, seed=seed) if task else None
     report = bound_report(policy, trans, states if states is not None else trans["obs"], s0, iterations=iterations,
                           seed=seed)
+    if missing:
+        report.setdefault("notes", []).append(
+            f"fitted C/D use only the transitions of the parents that store them; none from {', '.join(missing)}"
+        )
     report["available"] = True
     report["start_states_from"] = f"resets of {task}" if task else "stored transitions"
     return report

@@ -15,7 +15,9 @@ import torch
 from torch import Tensor
 
 from composable_sql.networks import fused_adam_ok as _fused
+from composable_sql.networks import soft_update
 from composable_sql.policy import EnergyPolicy
+from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target
 
 
@@ -68,10 +70,9 @@ class DDPGLearner:
     def __init__(self, obs_dim: int, act_dim: int, cfg: DDPGConfig, device: str, seed: int):
         self.cfg = cfg
         self.device = torch.device(device)
-        torch.manual_seed(seed)
-        self.policy = EnergyPolicy(
-            obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma, noise_scale=0.0
-        ).to(self.device)
+        with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
+            self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma, noise_scale=0.0)
+        self.policy.to(self.device)
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.policy.sampler).requires_grad_(False)
         self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
@@ -110,10 +111,8 @@ class DDPGLearner:
         a_loss.backward()
         self.a_opt.step()
 
-        with torch.no_grad():
-            for tgt, src in ((self.q_target, pol.q), (self.actor_target, pol.sampler)):
-                for p_t, p in zip(tgt.parameters(), src.parameters(), strict=True):
-                    p_t.lerp_(p, cfg.tau)
+        soft_update(self.q_target, pol.q, cfg.tau)
+        soft_update(self.actor_target, pol.sampler, cfg.tau)
         self.updates += 1
         return {"q_loss": q_loss.detach(), "q_mean": q.detach().mean()}
 

@@ -52,6 +52,8 @@ def _soft_dqn_train(spec, cfg, tcfg, env_fn, device, progress, checkpoint, resum
     return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta)
 
 
-register_algo(Algo("soft-q", SoftQConfig, "discrete", _tabular_train, "tabular soft Q-learning, softmax(Q/alpha)"))
-register_algo(Algo("q-learning", QLearningConfig, "discrete", _tabular_train, "tabular Q-learning, epsilon-greedy"))
+register_algo(Algo("soft-q", SoftQConfig, "discrete", _tabular_train, "tabular soft Q-learning, softmax(Q/alpha)",
+                   replay=False))
+register_algo(Algo("q-learning", QLearningConfig, "discrete", _tabular_train, "tabular Q-learning, epsilon-greedy",
+                   replay=False))
 register_algo(Algo("soft-dqn", SoftDQNConfig, "discrete", _soft_dqn_train, "neural soft Q-learning on cell coords"))

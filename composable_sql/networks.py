@@ -73,3 +73,10 @@ class Sampler(nn.Module):
 def fused_adam_ok(device: torch.device) -> bool:
     """Fused Adam (one kernel per step) exists for CPU and CUDA; ~3x faster step on CPU."""
     return device.type in ("cpu", "cuda")
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta' <- tau theta + (1 - tau) theta' (tau = 1: a hard copy)."""
+    for p_t, p in zip(target.parameters(), source.parameters(), strict=True):
+        p_t.lerp_(p, tau)

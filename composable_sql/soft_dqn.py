@@ -20,6 +20,8 @@ import torch
 from torch import Tensor
 
 from composable_sql.discrete_policy import CoordQPolicy
+from composable_sql.networks import soft_update
+from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_value_discrete
 
 
@@ -58,10 +60,11 @@ class SoftDQNLearner:
                  device: str, seed: int):
         self.cfg = cfg
         self.device = torch.device(device)
-        torch.manual_seed(seed)  # parameter initialisation only
-        self.policy = CoordQPolicy(
-            n_states, n_actions, height, width, cfg.hidden, cfg.alpha, cfg.gamma, cfg.fourier
-        ).to(self.device)
+        with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
+            self.policy = CoordQPolicy(
+                n_states, n_actions, height, width, cfg.hidden, cfg.alpha, cfg.gamma, cfg.fourier
+            )
+        self.policy.to(self.device)
         self.q_target = copy.deepcopy(self.policy.net).requires_grad_(False)
         self.opt = torch.optim.Adam(self.policy.net.parameters(), lr=cfg.lr)
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
@@ -94,9 +97,7 @@ class SoftDQNLearner:
         self.opt.step()
         self.updates += 1
         if self.updates % self.cfg.target_update_interval == 0:
-            with torch.no_grad():  # hard copy (tau = 1) or Polyak: theta' <- tau theta + (1 - tau) theta'
-                for p_t, p in zip(self.q_target.parameters(), self.policy.net.parameters(), strict=True):
-                    p_t.lerp_(p, self.cfg.target_tau)
+            soft_update(self.q_target, self.policy.net, self.cfg.target_tau)  # tau = 1: a hard copy
         return {"q_loss": loss.detach(), "q_mean": q.detach().mean()}
 
     def state_dict(self) -> dict:

@@ -14,7 +14,9 @@ import torch
 from torch import Tensor
 
 from composable_sql.networks import fused_adam_ok as _fused
+from composable_sql.networks import soft_update
 from composable_sql.policy import EnergyPolicy, propose_actions
+from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
 from composable_sql.svgd import energy_sampler_loss
 from composable_sql.temperature import FixedAlpha
@@ -66,10 +68,8 @@ class SoftQLearner:
     def __init__(self, obs_dim: int, act_dim: int, cfg: SQLConfig, device: str, seed: int):
         self.cfg = cfg
         self.device = torch.device(device)
-        torch.manual_seed(seed)  # parameter initialisation only
-        self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma).to(
-            self.device
-        )
+        with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
+            self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma).to(self.device)
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
         self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
         self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
@@ -140,10 +140,7 @@ class SoftQLearner:
 
     def update_target(self) -> None:
         """Hard copy (tau = 1) or Polyak: theta' <- tau theta + (1 - tau) theta'."""
-        tau = self.cfg.target_tau
-        with torch.no_grad():
-            for p_t, p in zip(self.q_target.parameters(), self.policy.q.parameters(), strict=True):
-                p_t.lerp_(p, tau)
+        soft_update(self.q_target, self.policy.q, self.cfg.target_tau)
 
     # -- checkpoint -------------------------------------------------------------
     def state_dict(self) -> dict:
