@@ -31,6 +31,8 @@ def rollout(
 ) -> Rollouts:
     """``episodes`` episodes; episode i resets with a seed derived from (seed, i).
 
+    An episode is a success if ``info['success']`` (or ``is_success``) was true at any step.
+
     The policy's noise comes from its own generator seeded by ``seed``, so an
     evaluation does not disturb (and is not disturbed by) a training run.
     """
