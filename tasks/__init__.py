@@ -19,4 +19,5 @@ register_task(
 
 __all__ = ["TaskSpec", "get_task", "make_env", "register_task", "task_names", "MultiGoalEnv"]
 from composable_sql.tasks import maze as _maze  # noqa: F401,E402  (registers the maze-* tasks)
+from composable_sql.tasks import metaworld_tasks as _mw  # noqa: F401,E402  (resolves mw/<task>)
 from composable_sql.tasks import point as _point  # noqa: F401,E402  (registers the point-* tasks)

@@ -267,6 +267,7 @@ WRITER = """
     for i, policy in enumerate(policies):
         e = reg.save("shared", policy, {{"kind": "trained", "writer": {w}, "i": i}})
         print(e.version, flush=True)
+        time.sleep(0.02)  # spread the saves over ~0.4 s so the two writers overlap even on a busy machine
 """
 
 

@@ -1,0 +1,93 @@
+"""Every Meta-World v3 task by name: ``mw/<task>`` (e.g. ``mw/reach-v3``, ``mw/push-v3``).
+
+A thin gymnasium wrapper of our own (not Meta-World's ``gym.make`` stack) so that
+``reset(seed=s)`` reproduces an episode: the seed picks one of the MT1 benchmark's 50
+pre-sampled goals for the task and seeds the simulator. Observations are the 39-d
+goal-observable Sawyer state as float32 (hand xyz, gripper, two object slots, the previous
+frame's 18 values, goal xyz; shared by all tasks, so one policy's spaces fit every task);
+actions are 4-d in [-1, 1]. ``info['success']`` is Meta-World's own flag. Episodes end by
+truncation at 500 steps (Meta-World's ``max_path_length``): never terminated.
+
+Defaults (alpha, steps) are starting points, not tuned here.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache, partial
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from composable_sql.errors import CsqlError
+from composable_sql.tasks.registry import TaskSpec, register_resolver
+
+MW_PREFIX = "mw/"
+HORIZON = 500
+
+
+@lru_cache(maxsize=1)
+def mw_task_names() -> tuple[str, ...]:
+    """The Meta-World v3 task names (imports metaworld on first use)."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return tuple(sorted(ALL_V3_ENVIRONMENTS))
+
+
+class MetaWorldEnv(gym.Env):
+    """One Meta-World v3 task with a goal chosen by the reset seed (see module docstring)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, env_name: str = "reach-v3", benchmark_seed: int = 0):
+        import metaworld
+
+        self.env_name = env_name
+        mt1 = metaworld.MT1(env_name, seed=benchmark_seed)  # the benchmark's 50 goals of this task
+        self._env = mt1.train_classes[env_name]()
+        self._tasks = list(mt1.train_tasks)
+        self._env.set_task(self._tasks[0])
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(39,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.task_index = int(self.np_random.integers(len(self._tasks)))
+        self._env.set_task(self._tasks[self.task_index])
+        self._env.seed(int(self.np_random.integers(2**31 - 1)))
+        obs, info = self._env.reset()
+        return np.asarray(obs, np.float32), {**info, "task_index": self.task_index}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float32).reshape(4), -1.0, 1.0)
+        obs, reward, _, _, info = self._env.step(a)
+        info = {**info, "success": bool(info.get("success", 0.0)), "reward_terms": {"reward": float(reward)}}
+        return np.asarray(obs, np.float32), float(reward), False, False, info
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def _resolve(name: str) -> TaskSpec | None:
+    if not name.startswith(MW_PREFIX):
+        return None
+    env_name = name[len(MW_PREFIX):]
+    try:
+        known = mw_task_names()
+    except ImportError:
+        raise CsqlError(f"task {name!r} needs Meta-World: pip install metaworld==3.1.1") from None
+    if env_name not in known:
+        raise CsqlError(f"unknown Meta-World task {env_name!r}; known: {', '.join(known)}")
+    return TaskSpec(
+        name=name,
+        factory=partial(MetaWorldEnv, env_name),
+        horizon=HORIZON,
+        description=f"Meta-World {env_name} (Sawyer, 39-d obs, goal by reset seed)",
+        default_alpha=0.1,
+        default_steps=50_000,
+        reward_terms=("reward",),
+        train_overrides={"eval_every": 10_000, "eval_episodes": 10},
+    )
+
+
+register_resolver(_resolve)
