@@ -254,7 +254,7 @@ def plot(
 
         plot_multigoal(policy, env, output, episodes=episodes, seed=seed)
     elif spec.action == "discrete":
-        from composable_sql.cli.discrete import plot_discrete
+        from composable_sql.maze_plot import plot_discrete
 
         plot_discrete(policy, env, output, episodes=episodes, seed=seed)
     else:

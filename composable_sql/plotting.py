@@ -61,9 +61,14 @@ def plot_multigoal(policy, env, output: str | Path, episodes: int = 100, seed: i
             ax.set_xlabel("a_x")
             ax.set_ylabel("a_y")
             ax.set_aspect("equal")
+    return save_figure(fig, output, dpi=90)
+
+
+def save_figure(fig, output: str | Path, dpi: int = 90) -> Path:
+    """Lay out, write a PNG (creating its folder) and close the figure."""
     fig.tight_layout()
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=90)
+    fig.savefig(output, dpi=dpi)
     plt.close(fig)
     return output
