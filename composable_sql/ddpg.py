@@ -95,11 +95,15 @@ class DDPGLearner:
     def episode_start(self) -> None:
         self.ou.reset()
 
-    def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
-        cfg, pol = self.cfg, self.policy
+    def td_target(self, batch: dict[str, Tensor]) -> Tensor:
+        """y = r + gamma (1 - terminated) Q'(s', mu'(s')) from the target critic and actor."""
         with torch.no_grad():
             q_next = self.q_target(batch["next_obs"], self._mu(self.actor_target, batch["next_obs"]))
-            y = soft_bellman_target(batch["rew"], batch["terminated"], q_next, cfg.gamma)
+            return soft_bellman_target(batch["rew"], batch["terminated"], q_next, self.cfg.gamma)
+
+    def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
+        cfg, pol = self.cfg, self.policy
+        y = self.td_target(batch)
         q = pol.q(batch["obs"], batch["act"])
         q_loss = 0.5 * (q - y).pow(2).mean()
         self.q_opt.zero_grad(set_to_none=True)

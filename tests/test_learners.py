@@ -35,17 +35,16 @@ def test_terminated_stops_bootstrapping_truncated_does_not():
 
 
 def test_ddpg_target_masks_termination_too():
-    learner = DDPGLearner(2, 2, DDPGConfig(hidden=(16, 16)), "cpu", 0)
+    learner = DDPGLearner(2, 2, DDPGConfig(hidden=(16, 16), gamma=0.9), "cpu", 0)
     with torch.no_grad():
         for p in learner.q_target.parameters():
             p.fill_(0.1)
-    learner.update(batch_of())  # runs; now check the rule directly on the target critic
     b = batch_of()
-    from composable_sql.soft_value import soft_bellman_target
-
     q_next = learner.q_target(b["next_obs"], learner._mu(learner.actor_target, b["next_obs"]))
-    y = soft_bellman_target(b["rew"], b["terminated"], q_next, 0.99)
-    assert y[0].item() == pytest.approx(1.0) and y[1].item() != pytest.approx(1.0)
+    y = learner.td_target(b)  # what update() regresses on
+    assert y[0].item() == pytest.approx(1.0)  # terminated: y = r
+    assert y[1].item() == pytest.approx(1.0 + 0.9 * q_next[1].item())  # truncated: bootstraps
+    assert abs(q_next[1].item()) > 1e-3
 
 
 def test_replay_keeps_terminated_and_truncated_apart_and_round_trips():
