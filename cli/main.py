@@ -108,6 +108,9 @@ def train(
     resume: Annotated[Path | None, typer.Option(help="Resume from this checkpoint (to --steps in total).")] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    record_every: Annotated[int, typer.Option(
+        help="Write a Rerun recording of one evaluation episode every K env steps, at evaluation points, "
+             "to recordings/<name>-step<t>.rrd (0: never).")] = 0,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
     from composable_sql.algos import prepare, train_on_task
@@ -157,11 +160,12 @@ def train(
             highlight=False, soft_wrap=True,
         )
     n_steps = tcfg.steps
+    on_eval = _recorder(record_every, task, spec, entry_name or (out.name if out else task), tcfg)
     if quiet:
-        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume)
+        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume, on_eval=on_eval)
     else:
         with training_progress(n_steps, f"{algo} {task}") as bar:
-            result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume)
+            result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume, on_eval=on_eval)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, make_env(task), result, algo, command)
     if reg is None:
@@ -177,6 +181,25 @@ def train(
     out_console.print(f"evaluate: csql eval {shown} --task {task}")
     if task == "multigoal" or spec.action == "discrete":
         out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}")
+
+
+def _recorder(every: int, task: str, spec, name: str, tcfg):
+    """--record-every K: a ``recording.PeriodicRecorder`` writing to recordings/ (None for K = 0)."""
+    if every < 0:
+        raise CsqlError(f"--record-every must be >= 0 env steps (got {every})")
+    if every == 0:
+        return None
+    if spec.action != "continuous":
+        raise CsqlError(f"--record-every records continuous tasks; {task!r} has {spec.action} actions")
+    from composable_sql.recording import PeriodicRecorder
+    from composable_sql.tasks import make_env
+
+    def report(t, summary):
+        out_console.print(f"step {t}: recorded {summary.path} (open it with: rerun {summary.path})",
+                          highlight=False, soft_wrap=True)
+
+    return PeriodicRecorder(every, lambda: make_env(task), Path("recordings"), name,
+                            tcfg.seed + 7919, final_step=tcfg.steps, report=report)
 
 
 def _print_metrics(metrics: dict, title: str) -> None:
@@ -316,6 +339,8 @@ from composable_sql.cli.registry_cmds import registry_app  # noqa: E402
 
 app.add_typer(registry_app, name="registry")
 __import__("composable_sql.cli.compose_cmds", fromlist=["register"]).register(app)  # csql compose
+__import__("composable_sql.cli.rollout_cmds", fromlist=["register"]).register(app)  # csql rollout
+__import__("composable_sql.cli.finetune_cmds", fromlist=["register"]).register(app)  # csql finetune
 
 
 def main() -> None:

@@ -75,11 +75,12 @@ def resolve_device(device: str) -> str:
     return str(dev)
 
 
-def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress, checkpoint, resume, meta):
+def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress, checkpoint, resume, meta,
+                         on_eval=None):
     """Run the shared replay loop for a built learner and keep the bounded replay samples."""
     result, replay = train(
         learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
-        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta,
+        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta, on_eval=on_eval,
     )
     states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
     transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
@@ -87,7 +88,7 @@ def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress
 
 
 def _continuous_train(
-    learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta
+    learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta, on_eval=None
 ) -> TrainOutput:
     env = env_fn()
     if not isinstance(env.action_space, gym.spaces.Box):
@@ -95,7 +96,7 @@ def _continuous_train(
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     learner = learner_cls(obs_dim, act_dim, cfg, device, tcfg.seed)
-    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta)
+    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta, on_eval)
 
 
 def _sql_train(*args, **kwargs) -> TrainOutput:
@@ -173,17 +174,23 @@ def prepare(
 
 
 def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint=None, resume=None,
-                  **kwargs) -> TrainOutput:
+                  on_eval=None, **kwargs) -> TrainOutput:
     """Train ``algo`` on the named task with its defaults; the library's main job.
 
     Takes ``prepare``'s arguments (steps, seed, alpha, overrides, train_overrides, device),
-    plus a progress callback and checkpoint/resume paths.
+    plus a progress callback, checkpoint/resume paths and ``on_eval(t, policy)``, called after
+    each periodic evaluation (continuous algos only).
     """
     from composable_sql.tasks import make_env
 
     spec, algo_obj, cfg, tcfg, device = prepare(task, algo, *args, **kwargs)
     meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg)}
+    extra = {}
+    if on_eval is not None:
+        if algo_obj.action != "continuous":
+            raise CsqlError(f"an evaluation callback (--record-every) needs a continuous algo, not {algo!r}")
+        extra["on_eval"] = on_eval
     return algo_obj.train_fn(
-        spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta
+        spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta, **extra
     )
 from composable_sql import discrete_algos as _discrete  # noqa: E402,F401  (registers soft-q, q-learning, soft-dqn)

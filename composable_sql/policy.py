@@ -26,6 +26,11 @@ class EnergyPolicy(nn.Module):
 
     noise_scale multiplies the sampler's noise xi: 1 for soft Q-learning, 0 for a
     deterministic actor (DDPG), which then always acts with xi = 0.
+
+    noise_bank (optional, [M, A]): xi is drawn uniformly from the first ``noise_bank_size``
+    rows of this fixed set instead of N(0, I) (fine-tuning's "shrinking the set of noise
+    samples", ``composable_sql.finetune``). A non-persistent buffer: not in the weights; the
+    spec carries the active rows, so a saved policy samples from the bank it was trained with.
     """
 
     def __init__(
@@ -37,6 +42,7 @@ class EnergyPolicy(nn.Module):
         gamma: float,
         noise_scale: float = 1.0,
         sampler_hidden: Sequence[int] | None = None,
+        noise_bank: Sequence[Sequence[float]] | Tensor | None = None,
     ):
         super().__init__()
         self.obs_dim, self.act_dim = obs_dim, act_dim
@@ -45,6 +51,23 @@ class EnergyPolicy(nn.Module):
         self.alpha, self.gamma, self.noise_scale = float(alpha), float(gamma), float(noise_scale)
         self.q = QNetwork(obs_dim, act_dim, self.hidden)
         self.sampler = Sampler(obs_dim, act_dim, self.sampler_hidden)
+        self.register_buffer("noise_bank", None, persistent=False)
+        self.noise_bank_size = 0
+        if noise_bank is not None:
+            self.set_noise_bank(torch.as_tensor(noise_bank, dtype=torch.float32))
+
+    def set_noise_bank(self, bank: Tensor | None, size: int | None = None) -> None:
+        """Draw xi from ``bank`` [M, A] (its first ``size`` rows, default all); None: back to N(0, I)."""
+        if bank is None:
+            self.noise_bank, self.noise_bank_size = None, 0
+            return
+        bank = torch.as_tensor(bank, dtype=torch.float32).reshape(-1, self.act_dim)
+        if bank.shape[0] < 1:
+            raise ValueError("a noise bank needs at least one row")
+        self.noise_bank = bank.to(self.device)
+        self.noise_bank_size = bank.shape[0] if size is None else int(size)
+        if not 1 <= self.noise_bank_size <= bank.shape[0]:
+            raise ValueError(f"noise bank size {self.noise_bank_size} not in [1, {bank.shape[0]}]")
 
     @property
     def device(self) -> torch.device:
@@ -55,7 +78,12 @@ class EnergyPolicy(nn.Module):
         return self.q(obs, act)
 
     def noise(self, shape: tuple[int, ...], generator: torch.Generator | None) -> Tensor:
-        xi = torch.randn(*shape, self.act_dim, generator=generator, device=self.device)
+        """xi [*shape, A]: N(0, I), or uniform over the active rows of the noise bank; times noise_scale."""
+        if self.noise_bank is None:
+            xi = torch.randn(*shape, self.act_dim, generator=generator, device=self.device)
+        else:
+            idx = torch.randint(0, self.noise_bank_size, shape, generator=generator, device=self.device)
+            xi = self.noise_bank[idx]
         return xi * self.noise_scale
 
     def sample(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
@@ -92,7 +120,7 @@ class EnergyPolicy(nn.Module):
 
     def spec(self) -> dict:
         """Everything needed to rebuild this module before loading its weights."""
-        return {
+        out = {
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
             "hidden": list(self.hidden),
@@ -101,6 +129,9 @@ class EnergyPolicy(nn.Module):
             "gamma": self.gamma,
             "noise_scale": self.noise_scale,
         }
+        if self.noise_bank is not None:  # only the active rows: what the policy samples from
+            out["noise_bank"] = self.noise_bank[: self.noise_bank_size].cpu().tolist()
+        return out
 
 
 def propose_actions(

@@ -65,11 +65,19 @@ class SoftQLearner:
 
     algo = "sql"
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: SQLConfig, device: str, seed: int):
+    def __init__(
+        self, obs_dim: int, act_dim: int, cfg: SQLConfig, device: str, seed: int, policy: EnergyPolicy | None = None
+    ):
+        """``policy``: start from these networks (fine-tuning; trained in place) instead of a fresh init."""
         self.cfg = cfg
         self.device = torch.device(device)
-        with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
-            self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma).to(self.device)
+        if policy is None:
+            with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
+                self.policy = EnergyPolicy(obs_dim, act_dim, cfg.hidden, cfg.alpha, cfg.gamma).to(self.device)
+        else:
+            if (policy.obs_dim, policy.act_dim) != (obs_dim, act_dim):
+                raise ValueError(f"policy is {policy.obs_dim}->{policy.act_dim}-d, the learner {obs_dim}->{act_dim}-d")
+            self.policy = policy.to(self.device)
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
         self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
         self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
@@ -130,6 +138,7 @@ class SoftQLearner:
         self.s_opt.step()
 
         self.updates += 1
+        self.policy.alpha = self.alpha_schedule(self.updates)  # alpha(t) after t updates (the saved policy's)
         if self.updates % cfg.target_update_interval == 0:
             self.update_target()
         return {"q_loss": q_loss.detach(), "q_mean": q.detach().mean()}

@@ -29,4 +29,6 @@ class LogLinearAlpha:
 
     def __call__(self, step: int) -> float:
         frac = 1.0 if self.steps <= 0 else min(max(step, 0) / self.steps, 1.0)
+        if frac >= 1.0:
+            return self.end  # exactly the final value (no exp(log()) round-off on cards)
         return math.exp(math.log(self.start) + frac * (math.log(self.end) - math.log(self.start)))

@@ -74,8 +74,13 @@ def train(
     resume: str | Path | None = None,
     progress: ProgressFn | None = None,
     meta: dict | None = None,
+    on_eval: Callable[[int, torch.nn.Module], None] | None = None,
 ) -> tuple[TrainResult, ReplayBuffer]:
-    """Train ``learner`` for ``cfg.steps`` env steps in total (a resumed run continues)."""
+    """Train ``learner`` for ``cfg.steps`` env steps in total (a resumed run continues).
+
+    ``on_eval(t, policy)``, if given, is called after each evaluation (e.g. to write a recording);
+    its time counts as evaluation time.
+    """
     env, eval_env = env_fn(), env_fn()
     obs_dim = int(np.prod(env.observation_space.shape)) if env.observation_space.shape else 1
     discrete = isinstance(env.action_space, gym.spaces.Discrete)
@@ -150,6 +155,8 @@ def train(
             ev = summarize(
                 rollout(learner.policy, eval_env, cfg.eval_episodes, cfg.seed + 7919), metrics_fn
             )
+            if on_eval is not None:
+                on_eval(t, learner.policy)
             eval_time += time.perf_counter() - e0
             wall = time.perf_counter() - start
             result.curve.append({"step": t, "wall_s": wall, "train_wall_s": wall - eval_time, **ev})

@@ -61,8 +61,14 @@ class MetaWorldEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, np.float32).reshape(4), -1.0, 1.0)
         obs, reward, _, _, info = self._env.step(a)
-        info = {**info, "success": bool(info.get("success", 0.0)), "reward_terms": {"reward": float(reward)}}
+        info = {**info, "success": bool(info.get("success", 0.0)), "reward_terms": {"reward": float(reward)},
+                "eef_pos": np.asarray(obs[0:3], np.float64),  # hand xyz (for recordings)
+                "target": np.asarray(obs[36:39], np.float64)}  # goal xyz (goal-observable layout)
         return np.asarray(obs, np.float32), float(reward), False, False, info
+
+    def mujoco_model_data(self):
+        """(mujoco.MjModel, mujoco.MjData) of the simulation, for drawing the scene (recording.py)."""
+        return self._env.model, self._env.data
 
     def close(self) -> None:
         self._env.close()

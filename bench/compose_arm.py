@@ -1,0 +1,205 @@
+"""bench/compose_arm: "reach while avoiding an obstacle" on the robot arm (issue 5; paper §6.2 avoid + stack).
+
+Per seed:
+  1. train ``reach-left`` and ``avoid-obstacle`` with soft Q-learning, each with its task's
+     default budget N env steps;
+  2. compose them (mean of the two Q-functions, ``csql compose``'s library path) and fit the
+     composed sampler on the union of their stored replay states: zero env steps after composing;
+  3. train from scratch on ``reach-left+avoid-obstacle`` with the same total budget, 2N;
+  4. evaluate each of the four policies for ``--episodes`` episodes on the combined task
+     (sampled actions): success (reached the left region with no collision so far, the combined
+     task's flag), reached (the region was entered at all), collision (the column was touched);
+  5. the bound report of the composition (``bounds_continuous.bound_report``, reward units)
+     and, for seed 0, a Rerun recording of one episode of each policy (``--record``).
+The paper saw: avoid-only never finished, task-only collided every time, the composition avoided
+and succeeded in all trials. Goal: composition >= 90% success with <= 5% of episodes colliding.
+
+    python bench/compose_arm.py --seeds 3 --jobs 2
+Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import RESULTS, command, machine, write_json  # noqa: E402
+
+REACH, AVOID = "reach-left", "avoid-obstacle"
+COMBINED = f"{REACH}+{AVOID}"
+POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "scratch on combined")
+
+
+def evaluate(policy, episodes: int, seed: int) -> dict:
+    """Success / reached / collision rates and mean return on the combined task; eef paths for the plot."""
+    import torch
+
+    from composable_sql.tasks import make_env
+
+    env = make_env(COMBINED)
+    gen = torch.Generator().manual_seed(20_000 + seed)
+    succ, reached, coll, rets, paths = [], [], [], [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=50_000 + 1000 * seed + i)
+        s = r = c = False
+        ret, path = 0.0, [np.asarray(info.get("eef_pos", obs[:3]), float)]
+        while True:
+            obs, rew, term, trunc, info = env.step(policy.act(obs, gen))
+            ret += float(rew)
+            s = s or bool(info["success"])
+            r = r or bool(info["parts"][REACH]["success"])
+            c = c or bool(info["collision"])
+            path.append(np.asarray(info["eef_pos"], float))
+            if term or trunc:
+                break
+        succ.append(s)
+        reached.append(r)
+        coll.append(c)
+        rets.append(ret)
+        paths.append(np.asarray(path))
+    return {"success_rate": float(np.mean(succ)), "reached_rate": float(np.mean(reached)),
+            "collision_rate": float(np.mean(coll)), "mean_return": float(np.mean(rets)), "paths": paths}
+
+
+def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    from composable_sql.algos import train_on_task
+    from composable_sql.bounds_continuous import bound_report
+    from composable_sql.compose import compose, fit_composed_sampler
+    from composable_sql.tasks import get_task, make_env
+
+    n = steps or get_task(REACH).default_steps
+    n_avoid = steps or get_task(AVOID).default_steps
+    trained, wall = {}, {}
+    for task, budget in ((REACH, n), (AVOID, n_avoid), (COMBINED, n + n_avoid)):
+        t0 = time.perf_counter()
+        trained[task] = train_on_task(task, "sql", steps=budget, seed=seed)
+        wall[task] = round(time.perf_counter() - t0, 1)
+        print(f"  seed {seed}: trained {task} ({budget} steps) in {wall[task]:.0f} s", flush=True)
+    parts = [trained[REACH].policy, trained[AVOID].policy]
+    states = np.concatenate([trained[REACH].replay_states, trained[AVOID].replay_states])
+    composed = compose(parts, seed=seed)
+    t0 = time.perf_counter()
+    fit = fit_composed_sampler(composed, states, fit_steps, seed=seed)
+    fit_wall = time.perf_counter() - t0
+    trans = {k: np.concatenate([trained[REACH].replay_transitions[k], trained[AVOID].replay_transitions[k]])
+             for k in ("obs", "act", "next_obs", "terminated")}
+    env = make_env(COMBINED)
+    s0 = np.stack([env.reset(seed=60_000 + i)[0] for i in range(32)]).astype(np.float32)
+    t0 = time.perf_counter()
+    bounds = bound_report(composed, trans, states, s0, seed=seed)
+    bounds_wall = time.perf_counter() - t0
+    policies = dict(zip(POLICIES, (parts[0], parts[1], composed, trained[COMBINED].policy), strict=True))
+    evals, recordings = {}, {}
+    for label, pol in policies.items():
+        evals[label] = evaluate(pol, episodes, seed)
+        if record and seed == 0:
+            recordings[label] = _record(pol, label)
+        e = evals[label]
+        print(f"  seed {seed} {label:22s}: success {e['success_rate']:.2f} reached {e['reached_rate']:.2f} "
+              f"collision {e['collision_rate']:.2f}", flush=True)
+    return {
+        "seed": seed,
+        "steps": {REACH: n, AVOID: n_avoid, COMBINED: n + n_avoid},
+        "train_wall_s": wall,
+        "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "final_loss": getattr(fit, "final_loss", None)},
+        "bounds": bounds,
+        "bounds_wall_s": round(bounds_wall, 1),
+        "eval": {k: {a: b for a, b in v.items() if a != "paths"} for k, v in evals.items()},
+        "recordings": recordings,
+        "_paths": {k: v["paths"][:10] for k, v in evals.items()},
+    }
+
+
+def _record(policy, label: str) -> str:
+    from composable_sql.recording import record_rollouts
+    from composable_sql.tasks import make_env
+
+    path = RESULTS / f"compose_arm_{label.split()[0].replace('-', '_')}.rrd"
+    record_rollouts(policy, lambda: make_env(COMBINED), episodes=1, seed=0, path=path)
+    return str(path.relative_to(RESULTS.parent.parent))
+
+
+def summarize(seeds: list[dict]) -> dict:
+    out = {}
+    for label in POLICIES:
+        rows = [s["eval"][label] for s in seeds]
+        out[label] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        out[label]["per_seed_success"] = [r["success_rate"] for r in rows]
+        out[label]["per_seed_collision"] = [r["collision_rate"] for r in rows]
+    comp = out["composed"]
+    out["goal_met"] = bool(comp["success_rate"] >= 0.9 and comp["collision_rate"] <= 0.05)
+    return out
+
+
+def plot(seeds: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from composable_sql.tasks import make_env
+
+    markers = getattr(make_env(COMBINED).unwrapped.envs[0], "markers", lambda: {})()
+    fig, axes = plt.subplots(1, len(POLICIES) + 1, figsize=(4 * (len(POLICIES) + 1), 4))
+    for ax, label in zip(axes, POLICIES, strict=False):
+        for p in seeds[0]["_paths"][label]:
+            ax.plot(p[:, 1], p[:, 0], lw=0.8, alpha=0.7)
+        ob = markers.get("obstacle")
+        if ob is not None:
+            ax.add_patch(plt.Circle((ob["pos"][1], ob["pos"][0]), ob.get("radius", 0.05), color="r", alpha=0.4))
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("y (left is +y) [m]")
+        ax.set_ylabel("x (forward) [m]")
+        ax.set_aspect("equal")
+        ax.invert_xaxis()
+    ax = axes[-1]
+    rates = summarize(seeds)
+    xs = np.arange(len(POLICIES))
+    ax.bar(xs - 0.2, [rates[k]["success_rate"] for k in POLICIES], 0.4, label="success")
+    ax.bar(xs + 0.2, [rates[k]["collision_rate"] for k in POLICIES], 0.4, label="collision")
+    ax.set_xticks(xs, [k.split()[0] for k in POLICIES], rotation=20, fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    ax.set_title(f"rates over {len(seeds)} seeds", fontsize=10)
+    fig.suptitle("end-effector paths seen from above (seed 0, 10 episodes each) on reach-left+avoid-obstacle")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=None, help="env steps per constituent (default: task default)")
+    ap.add_argument("--fit-steps", type=int, default=500, help="composed-sampler fit steps (csql compose's default)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-record", dest="record", action="store_false")
+    ap.add_argument("--name", default="compose_arm")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps) for s in range(args.seeds)]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        seeds = list(pool.map(run_seed, *zip(*jobs, strict=True)))
+    plot(seeds, RESULTS / f"{args.name}.png")
+    for s in seeds:
+        s.pop("_paths")
+    payload = {"benchmark": "compose_arm", "command": command(), "machine": machine(), "config": vars(args),
+               "wall_s": round(time.perf_counter() - t0, 1), "summary": summarize(seeds), "seeds": seeds}
+    path = write_json(args.name, payload)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

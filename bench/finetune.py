@@ -1,0 +1,190 @@
+"""bench/finetune: MaxEnt-pretrained init vs DDPG-pretrained init vs scratch on new tasks (issue 6; SQL paper §5.3).
+
+Per family (robosuite arm, Meta-World Sawyer):
+  1. pretrain soft Q-learning and DDPG on the family's broad task (``explore`` / ``mw-explore``:
+     reward = end-effector speed in any direction inside the workspace), ``--pretrain-steps``;
+  2. on each new task of the family (not the pretraining task), for each seed, with equal
+     budgets: fine-tune from the SQL init (``csql finetune``'s library path: alpha anneals
+     log-linearly from the init's alpha to 0.001 over half the run), fine-tune from the DDPG init
+     (the same schedule; its actor becomes a sampler with noise scale 1), and soft Q-learning
+     from scratch with the task's defaults;
+  3. evaluation every ``--eval-every`` env steps (``--eval-episodes`` episodes, sampled actions):
+     env steps to 80% success, final success, area under the success curve (mean success over
+     the evaluation points).
+Goal: the MaxEnt init reaches 80% success in at most half the env steps of scratch on every task.
+
+    python bench/finetune.py --seeds 3 --jobs 2
+Writes bench/results/finetune.json and finetune.png (one panel of curves per task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import RESULTS, command, machine, write_json  # noqa: E402
+
+FAMILIES = {
+    "robosuite": {"pretrain": "explore", "tasks": ("reach-right", "reach-forward")},
+    "metaworld": {"pretrain": "mw-explore", "tasks": ("mw/reach-v3", "mw-reach-left")},
+}
+INITS = ("maxent", "ddpg", "scratch")
+THRESHOLD = 0.8
+
+
+def pretrain(job) -> dict:
+    family, algo, steps, threads, folder = job
+    import torch
+
+    torch.set_num_threads(threads)
+    from composable_sql.algos import train_on_task
+    from composable_sql.cards import trained_card
+    from composable_sql.policy_io import save_policy
+    from composable_sql.tasks import get_task, make_env
+
+    task = FAMILIES[family]["pretrain"]
+    t0 = time.perf_counter()
+    out = train_on_task(task, algo, steps=steps, seed=0, train_overrides={"eval_every": 0, "eval_episodes": 5})
+    path = Path(folder) / f"{family}-{algo}"
+    card = trained_card(get_task(task), make_env(task), out, algo, command())
+    save_policy(path, out.policy, card, out.replay_states, overwrite=True, transitions=out.replay_transitions)
+    wall = round(time.perf_counter() - t0, 1)
+    print(f"pretrained {algo} on {task} ({steps} steps) in {wall:.0f} s", flush=True)
+    return {"family": family, "algo": algo, "task": task, "steps": steps, "wall_s": wall, "path": str(path),
+            "final": {k: v for k, v in out.result.final.items() if isinstance(v, float | int)}}
+
+
+def finetune_run(job) -> dict:
+    task, init, seed, steps, every, episodes, threads, init_path = job
+    import torch
+
+    torch.set_num_threads(threads)
+    from composable_sql.algos import train_on_task
+    from composable_sql.finetune import plan_finetune, run_finetune
+
+    loop = {"eval_every": every, "eval_episodes": episodes}
+    t0 = time.perf_counter()
+    if init == "scratch":
+        out = train_on_task(task, "sql", steps=steps, seed=seed, train_overrides=loop)
+        schedule = None
+    else:
+        plan = plan_finetune(init_path, task, steps=steps, seed=seed, train_overrides=loop)
+        out = run_finetune(plan)
+        schedule = plan.schedule.card()
+    curve = [{k: r[k] for k in ("step", "train_wall_s", "success_rate", "mean_return")} for r in out.result.curve]
+    row = {"task": task, "init": init, "seed": seed, "curve": curve, "schedule": schedule,
+           "wall_s": round(time.perf_counter() - t0, 1), **curve_stats(curve)}
+    print(f"{init:8s} {task:16s} seed {seed}: to-80% {row['steps_to_threshold']} final {row['final_success']:.2f} "
+          f"auc {row['auc']:.2f} ({row['wall_s']:.0f} s)", flush=True)
+    return row
+
+
+def curve_stats(curve: list[dict]) -> dict:
+    """First env step with success >= THRESHOLD (None if never), final success, AUC = mean success over points."""
+    hit = next((r["step"] for r in curve if r["success_rate"] >= THRESHOLD), None)
+    return {"steps_to_threshold": hit, "final_success": curve[-1]["success_rate"],
+            "auc": float(np.mean([r["success_rate"] for r in curve]))}
+
+
+def summarize(runs: list[dict], steps: dict[str, int]) -> dict:
+    out: dict = {}
+    for task in dict.fromkeys(r["task"] for r in runs):
+        out[task] = {}
+        for init in INITS:
+            rs = [r for r in runs if r["task"] == task and r["init"] == init]
+            if not rs:
+                continue
+            hits = [r["steps_to_threshold"] for r in rs]
+            # a run that never reached the threshold counts as the full budget (a lower bound on its true value)
+            eff = [h if h is not None else steps[task] for h in hits]
+            out[task][init] = {"seeds": len(rs), "steps_to_threshold": hits,
+                               "steps_to_threshold_mean_censored": float(np.mean(eff)),
+                               "reached_threshold": sum(h is not None for h in hits),
+                               "final_success_mean": float(np.mean([r["final_success"] for r in rs])),
+                               "auc_mean": float(np.mean([r["auc"] for r in rs]))}
+        m, s = out[task].get("maxent"), out[task].get("scratch")
+        if m and s:
+            out[task]["maxent_at_most_half_of_scratch"] = bool(
+                m["reached_threshold"] == m["seeds"] and
+                m["steps_to_threshold_mean_censored"] <= 0.5 * s["steps_to_threshold_mean_censored"])
+    return out
+
+
+def plot(runs: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in runs))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
+    colors = {"maxent": "tab:blue", "ddpg": "tab:red", "scratch": "tab:gray"}
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for r in (r for r in runs if r["task"] == task):
+            ax.plot([c["step"] for c in r["curve"]], [c["success_rate"] for c in r["curve"]], color=colors[r["init"]],
+                    alpha=0.8, marker="o", ms=2, label=r["init"] + " init" if r["seed"] == 0 else None)
+        ax.axhline(THRESHOLD, color="k", lw=0.5, ls=":")
+        ax.set_title(task, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.legend(fontsize=8)
+    fig.suptitle("fine-tuning from a MaxEnt (SQL) or deterministic (DDPG) pretrained policy vs scratch; one line per seed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--pretrain-steps", default="robosuite=10000,metaworld=20000")
+    ap.add_argument("--steps", default="robosuite=6000,metaworld=15000", help="fine-tuning budget per family")
+    ap.add_argument("--eval-every", default="robosuite=1000,metaworld=2500")
+    ap.add_argument("--eval-episodes", type=int, default=10)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=None, help="folder for the pretrained policies (default: a temp folder)")
+    ap.add_argument("--name", default="finetune")
+    args = ap.parse_args()
+
+    def per_family(text: str) -> dict[str, int]:
+        return {k: int(v) for k, v in (kv.split("=") for kv in text.split(","))}
+
+    pre, steps, every = per_family(args.pretrain_steps), per_family(args.steps), per_family(args.eval_every)
+    families = args.families.split(",")
+    folder = args.out or tempfile.mkdtemp(prefix="csql-finetune-")
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        pre_jobs = [(f, a, pre[f], args.threads, folder) for f in families for a in ("sql", "ddpg")]
+        pretrained = list(pool.map(pretrain, pre_jobs))
+        paths = {(p["family"], p["algo"]): p["path"] for p in pretrained}
+        jobs = []
+        for f in families:
+            for task in FAMILIES[f]["tasks"]:
+                for seed in range(args.seeds):
+                    for init, algo in (("maxent", "sql"), ("ddpg", "ddpg"), ("scratch", None)):
+                        jobs.append((task, init, seed, steps[f], every[f], args.eval_episodes, args.threads,
+                                     paths.get((f, algo))))
+        jobs.sort(key=lambda j: -j[3])
+        runs = list(pool.map(finetune_run, jobs))
+    task_steps = {t: steps[f] for f in families for t in FAMILIES[f]["tasks"]}
+    payload = {"benchmark": "finetune", "command": command(), "machine": machine(), "config": vars(args),
+               "wall_s": round(time.perf_counter() - t0, 1), "pretrained": pretrained,
+               "summary": summarize(runs, task_steps), "runs": runs}
+    path = write_json(args.name, payload)
+    plot(runs, RESULTS / f"{args.name}.png")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

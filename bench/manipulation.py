@@ -1,0 +1,219 @@
+"""bench/manipulation: soft Q-learning vs SB3 SAC on the arm tasks, several seeds (issue 5).
+
+For each task, seed and learner: train from scratch and evaluate ``--eval-episodes``
+episodes (new reset seeds, the same for both learners) at every budget point; record
+success rate, mean return and the training wall time (evaluation excluded) at each point.
+Ours is `csql train`'s learner with the task's defaults (its stochastic policy is what is
+evaluated); the peer is Stable-Baselines3 SAC with its defaults (2x256, batch 256, automatic
+entropy, learning_starts 100), evaluated deterministically as SB3's `evaluate_policy` does.
+Both count an episode a success if ``info['success']`` was true at any step.
+
+    python bench/manipulation.py --seeds 3 --jobs 2
+    python bench/manipulation.py --tasks mw/reach-v3 --budgets 10000,20000,30000
+
+Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
+manipulation.png (success and return vs env steps and vs wall time, one column per task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import RESULTS, command, machine, write_json  # noqa: E402
+
+DEFAULT_TASKS = ("reach-left", "avoid-obstacle", "reach-left+avoid-obstacle", "mw/reach-v3")
+EVAL_SEED = 7919  # the training loop's evaluation seed offset (seed + 7919), used for SB3 too
+
+
+class SB3Policy:
+    """What ``composable_sql.evaluation.rollout`` needs from a policy: ``device`` and ``act``."""
+
+    def __init__(self, model, deterministic: bool = True):
+        import torch
+
+        self.model, self.device, self.deterministic = model, torch.device("cpu"), deterministic
+
+    def act(self, obs, generator=None, deterministic: bool = False):
+        action, _ = self.model.predict(obs, deterministic=self.deterministic)
+        return action
+
+
+def budget_points(task: str, budgets: list[int] | None) -> list[int]:
+    from composable_sql.tasks import get_task
+
+    if budgets:
+        return sorted(budgets)
+    steps = get_task(task).default_steps
+    return [steps // 4, steps // 2, 3 * steps // 4, steps]
+
+
+def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    # evaluate at every budget point: eval_every = gcd of the points
+    from math import gcd
+
+    from composable_sql.algos import train_on_task
+
+    every = 0
+    for p in points:
+        every = gcd(every, p)
+    t0 = time.perf_counter()
+    out = train_on_task(task, "sql", steps=points[-1], seed=seed,
+                        train_overrides={"eval_every": every, "eval_episodes": episodes})
+    keep = set(points)
+    curve = [_row(r) for r in out.result.curve if r["step"] in keep]
+    return {"learner": "sql", "task": task, "seed": seed, "curve": curve, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _row(r: dict) -> dict:
+    row = {k: r[k] for k in ("step", "train_wall_s", "success_rate", "mean_return") if k in r}
+    for k in ("collision_rate", "final_distance"):
+        if k in r:
+            row[k] = r[k]
+    return row
+
+
+def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    from stable_baselines3 import SAC
+
+    from composable_sql.evaluation import rollout, summarize
+    from composable_sql.tasks import get_task, make_env
+
+    spec = get_task(task)
+    env, eval_env = make_env(task), make_env(task)
+    env.reset(seed=seed)
+    model = SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu")
+    curve, t_train, done, t0 = [], 0.0, 0, time.perf_counter()
+    for p in points:
+        s0 = time.perf_counter()
+        model.learn(total_timesteps=p - done, reset_num_timesteps=done == 0, progress_bar=False)
+        t_train += time.perf_counter() - s0
+        done = p
+        ev = summarize(rollout(SB3Policy(model), eval_env, episodes, seed + EVAL_SEED), spec.metrics)
+        curve.append(_row({"step": p, "train_wall_s": t_train, **ev}))
+    wall = round(time.perf_counter() - t0, 1)
+    return {"learner": "sb3_sac", "task": task, "seed": seed, "curve": curve, "wall_s": wall}
+
+
+def _job(args) -> dict:
+    learner, task, seed, points, episodes, threads = args
+    fn = run_ours if learner == "sql" else run_sac
+    row = fn(task, seed, points, episodes, threads)
+    last = row["curve"][-1]
+    print(f"{learner:8s} {task:28s} seed {seed}: success {last['success_rate']:.2f} return {last['mean_return']:.1f} "
+          f"at {last['step']} steps, {last['train_wall_s']:.0f} s train", flush=True)
+    return row
+
+
+def summary(runs: list[dict]) -> dict:
+    """Per task and learner: mean success and train wall time at each budget point over seeds."""
+    import numpy as np
+
+    out: dict = {}
+    for r in runs:
+        out.setdefault(r["task"], {}).setdefault(r["learner"], []).append(r)
+    table: dict = {}
+    for task, by in out.items():
+        table[task] = {}
+        for learner, rs in by.items():
+            steps = [row["step"] for row in rs[0]["curve"]]
+
+            def mean(key: str, rs=rs, steps=steps) -> list[float]:
+                return [float(np.mean([x["curve"][i][key] for x in rs])) for i in range(len(steps))]
+
+            table[task][learner] = {
+                "seeds": len(rs), "steps": steps, "success_mean": mean("success_rate"),
+                "return_mean": mean("mean_return"), "train_wall_s_mean": mean("train_wall_s"),
+            }
+    return table
+
+
+def plot(runs: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in runs))
+    fig, axes = plt.subplots(3, len(tasks), figsize=(4.2 * len(tasks), 10), squeeze=False)
+    colors = {"sql": "tab:blue", "sb3_sac": "tab:orange"}
+    for j, task in enumerate(tasks):
+        for r in (r for r in runs if r["task"] == task):
+            steps = [c["step"] for c in r["curve"]]
+            wall = [c["train_wall_s"] for c in r["curve"]]
+            succ = [c["success_rate"] for c in r["curve"]]
+            ret = [c["mean_return"] for c in r["curve"]]
+            label = r["learner"] if r["seed"] == 0 else None
+            kw = dict(color=colors.get(r["learner"], "k"), marker="o", ms=3, alpha=0.8, label=label)
+            axes[0, j].plot(steps, succ, **kw)
+            axes[1, j].plot(wall, succ, **kw)
+            axes[2, j].plot(steps, ret, **kw)
+        axes[0, j].set_title(task, fontsize=10)
+        axes[0, j].set_xlabel("env steps")
+        axes[1, j].set_xlabel("training wall time [s]")
+        axes[2, j].set_xlabel("env steps")
+        axes[0, j].set_ylabel("success rate")
+        axes[1, j].set_ylabel("success rate")
+        axes[2, j].set_ylabel("mean return")
+        for i in range(2):
+            axes[i, j].set_ylim(-0.05, 1.05)
+        axes[0, j].legend(fontsize=8)
+    fig.suptitle("ours (SQL, stochastic policy) vs SB3 SAC (deterministic eval), one line per seed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated task names")
+    ap.add_argument("--learners", default="sql,sb3_sac")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budgets", default="", help="comma-separated env-step budget points (default: per task)")
+    ap.add_argument("--mw-budgets", default="10000,20000,30000", help="budget points for mw/ tasks")
+    ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--name", default="manipulation")
+    args = ap.parse_args()
+
+    budgets = [int(b) for b in args.budgets.split(",") if b]
+    mw_budgets = [int(b) for b in args.mw_budgets.split(",") if b]
+    jobs = []
+    for task in args.tasks.split(","):
+        points = budget_points(task, mw_budgets if task.startswith("mw/") and not budgets else budgets)
+        for learner in args.learners.split(","):
+            for seed in range(args.seeds):
+                jobs.append((learner, task, seed, points, args.eval_episodes, args.threads))
+    # longest first, so the two workers finish together
+    jobs.sort(key=lambda j: -j[3][-1] * (1.6 if j[0] == "sb3_sac" else 1.0))
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        runs = list(pool.map(_job, jobs))
+    payload = {
+        "benchmark": "manipulation",
+        "command": command(),
+        "machine": machine(),
+        "config": vars(args),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "summary": summary(runs),
+        "runs": runs,
+    }
+    path = write_json(args.name, payload)
+    plot(runs, RESULTS / f"{args.name}.png")
+    print(f"wrote {path} and {RESULTS / (args.name + '.png')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,472 @@
+"""Rerun recordings: `csql rollout`, `csql train --record-every`, the MuJoCo scene; read back with rerun.dataframe."""
+
+import contextlib
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import rerun as rr
+import rerun.dataframe as rdf
+import torch
+from typer.testing import CliRunner
+
+from composable_sql.errors import CsqlError
+from composable_sql.evaluation import rollout
+from composable_sql.mujoco_scene import (
+    GEOM_BOX,
+    GEOM_CAPSULE,
+    GEOM_MESH,
+    GEOM_PLANE,
+    GEOM_SPHERE,
+    MujocoScene,
+    drawn_geoms,
+    scene_geoms,
+    wxyz_to_xyzw,
+    z_to_axis_xyzw,
+)
+from composable_sql.policy import EnergyPolicy
+from composable_sql.recording import PeriodicRecorder, default_recording_path, record_rollouts
+from composable_sql.registry import load_any
+from composable_sql.tasks import make_env
+from tests.helpers import TINY_SQL
+
+runner = CliRunner()
+GOLDEN = Path(__file__).parent / "golden" / "registry" / "golden-multigoal" / "1"
+
+
+@pytest.fixture(autouse=True)
+def _strict_rerun():
+    """Rerun warnings (e.g. a rotation silently dropped) are errors in these tests."""
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(False)
+
+
+def _app():
+    from composable_sql.cli.main import app
+
+    return app
+
+
+@contextlib.contextmanager
+def _cwd(path: Path):
+    old = Path.cwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(old)
+
+
+def _entities(path: Path) -> set[str]:
+    rec = rdf.load_recording(str(path))
+    return {c.entity_path for c in rec.schema().component_columns()}
+
+
+def _series(path: Path, entity: str, component: str = "Scalar") -> np.ndarray:
+    """The values of one entity on the `step` timeline, in step order, as float64 (rows, ...)."""
+    rec = rdf.load_recording(str(path))
+    table = rec.view(index="step", contents=entity).select().read_all()
+    steps = np.asarray(table.column("step").to_pylist())
+    assert np.all(np.diff(steps.astype(np.int64)) > 0), f"{entity}: steps not increasing"
+    rows = table.column(f"{entity}:{component}").to_pylist()
+    return np.asarray([np.asarray(r, np.float64).reshape(-1) for r in rows])
+
+
+# --------------------------------------------------------------------------- plain functions
+def test_wxyz_to_xyzw_moves_w_last():
+    q = np.array([[0.5, 0.1, 0.2, 0.3], [1.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(wxyz_to_xyzw(q), [[0.1, 0.2, 0.3, 0.5], [0.0, 0.0, 0.0, 1.0]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("axis", [(0, 0, 1), (1, 0, 0), (0, 1, 1), (0, 0, -1), (0.3, -0.2, 0.9)])
+def test_z_to_axis_quaternion_turns_z_onto_the_axis(axis):
+    q = z_to_axis_xyzw(axis)
+    out = np.zeros(3)
+    mujoco.mju_rotVecQuat(out, np.array([0.0, 0.0, 1.0]), np.r_[q[3], q[:3]].astype(np.float64))  # MuJoCo: wxyz
+    np.testing.assert_allclose(out, np.asarray(axis) / np.linalg.norm(axis), atol=1e-6)
+
+
+def test_default_recording_path_is_safe_for_refs_and_task_names():
+    p = default_recording_path("golden-multigoal@1", "mw/reach-v3", 3)
+    assert p == Path("recordings/golden-multigoal-v1-mw-reach-v3-seed3.rrd")
+    assert default_recording_path("runs/left.pt", "multigoal", 0).name == "left-multigoal-seed0.rrd"
+
+
+SCENE_XML = """
+<mujoco>
+  <asset><mesh name="tet" vertex="0 0 0  1 0 0  0 1 0  0 0 1"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 1"/>
+    <body name="box body" pos="0 0 1">
+      <freejoint/>
+      <geom name="visual" type="box" size=".1 .2 .3" contype="0" conaffinity="0" rgba="1 0 0 1"/>
+      <geom name="collision" type="box" size=".1 .2 .3"/>
+      <geom name="hidden" type="sphere" size=".1" group="3"/>
+      <geom name="clear" type="sphere" size=".1" rgba="1 1 1 0"/>
+    </body>
+    <body name="arm" pos="1 0 1" quat="0.7071068 0 0.7071068 0">
+      <geom name="cap" type="capsule" size=".05 .2"/>
+      <geom name="ball" type="sphere" size=".07" pos="0 0 .3"/>
+      <geom name="tet" type="mesh" mesh="tet"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_scene_draws_visible_geoms_once_and_skips_collision_duplicates_and_hidden_ones():
+    model = mujoco.MjModel.from_xml_string(SCENE_XML)
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in drawn_geoms(model)]
+    assert names == ["floor", "visual", "cap", "ball", "tet"]
+    geoms = {g.name: g for g in scene_geoms(model)}
+    assert geoms["floor"].kind == GEOM_PLANE and geoms["visual"].kind == GEOM_BOX
+    np.testing.assert_allclose(geoms["visual"].size, [0.1, 0.2, 0.3])
+    assert list(geoms["visual"].rgba) == [255, 0, 0, 255]
+    assert geoms["cap"].kind == GEOM_CAPSULE and geoms["ball"].kind == GEOM_SPHERE
+    np.testing.assert_allclose(geoms["ball"].pos, [0, 0, 0.3])
+    tet = geoms["tet"]
+    assert tet.kind == GEOM_MESH and tet.vertices.shape == (4, 3) and tet.faces.shape[1] == 3
+    assert tet.faces.max() < 4
+
+
+def test_scene_poses_are_world_frame_xyzw_and_read_back_from_the_recording(tmp_path):
+    model = mujoco.MjModel.from_xml_string(SCENE_XML)
+    data = mujoco.MjData(model)
+    scene = MujocoScene(model)
+    assert [scene.body_names[b] for b in scene.bodies] == ["world", "box_body", "arm"]
+    pos, quat = [], []
+    for _ in range(5):  # the free box falls; the arm is fixed, rotated 90 degrees about y
+        mujoco.mj_step(model, data)
+        p, q = scene.poses(data)
+        pos.append(p)
+        quat.append(q)
+    rec = rr.RecordingStream("csql-test")
+    path = tmp_path / "scene.rrd"
+    rec.save(path)
+    scene.log_static(rec)
+    scene.send_poses(rec, [rr.TimeColumn("step", sequence=np.arange(5))], np.stack(pos), np.stack(quat))
+    rec.flush(blocking=True)
+    rec.disconnect()
+    ents = _entities(path)
+    assert {"/world/bodies/box_body/visual", "/world/bodies/arm/cap", "/world/bodies/arm/tet"} <= ents
+    assert "/world/bodies/box_body/collision" not in ents
+    q_arm = _series(path, "/world/bodies/arm", "RotationQuat")
+    np.testing.assert_allclose(q_arm, np.tile([0.0, 0.7071068, 0.0, 0.7071068], (5, 1)), atol=1e-6)
+    z_box = _series(path, "/world/bodies/box_body", "Translation3D")[:, 2]
+    assert z_box.shape == (5,) and np.all(np.diff(z_box) < 0)  # falling
+    np.testing.assert_allclose(z_box, np.stack(pos)[:, 1, 2], rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- point task (no MuJoCo)
+def test_point_recording_matches_the_rollout_and_the_policy(tmp_path):
+    policy, card = load_any(GOLDEN)
+    path = tmp_path / "mg.rrd"
+    summary = record_rollouts(policy, lambda: make_env("multigoal"), 2, 5, path)
+    # the same episodes as evaluation.rollout / csql eval with that seed
+    ref = rollout(policy, make_env("multigoal"), 2, 5)
+    np.testing.assert_allclose([e["return"] for e in summary.episodes], ref.returns)
+    n = sum(ref.lengths)
+    assert summary.steps == n and [e["length"] for e in summary.episodes] == ref.lengths
+    det = record_rollouts(policy, lambda: make_env("multigoal"), 2, 5, tmp_path / "det.rrd", deterministic=True)
+    ref_det = rollout(policy, make_env("multigoal"), 2, 5, deterministic=True)
+    np.testing.assert_allclose([e["return"] for e in det.episodes], ref_det.returns)
+    assert not np.allclose(ref_det.returns, ref.returns)
+
+    ents = _entities(path)
+    terms = {f"/reward/terms/{t}" for t in card["reward_terms"]}
+    want = {"/reward/total", "/action/a0", "/action/a1", "/value/q", "/value/soft_v", "/world/eef",
+            "/world/eef_path", "/events", *terms}
+    assert want <= ents, want - ents
+    assert not any(e.startswith("/world/bodies") for e in ents)  # no MuJoCo scene here
+    series = {e: _series(path, e) for e in ("/reward/total", "/action/a0", "/value/q", "/value/soft_v", *terms)}
+    for e, v in series.items():
+        assert v.shape == (n, 1), (e, v.shape)
+        assert np.isfinite(v).all(), e
+    total = sum(series[t] for t in terms)
+    np.testing.assert_allclose(series["/reward/total"], total, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(series["/reward/total"].sum(), sum(ref.returns), rtol=1e-5)
+
+    # row k is the decision at s_k: Q(s_k, a_k) with s_k the point drawn at row k - 1 (within an episode)
+    eef = _series(path, "/world/eef", "Position3D")
+    assert eef.shape == (n, 3) and np.all(eef[:, 2] == 0)
+    acts = np.hstack([_series(path, "/action/a0"), _series(path, "/action/a1")])
+    k = np.arange(1, ref.lengths[0])
+    with torch.no_grad():
+        q = policy.q_value(torch.as_tensor(eef[k - 1, :2], dtype=torch.float32),
+                           torch.as_tensor(acts[k], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(series["/value/q"][k, 0], q, rtol=1e-5, atol=1e-5)
+
+
+def test_cli_rollout_writes_the_default_file_and_prints_its_path(tmp_path):
+    with _cwd(tmp_path):
+        res = runner.invoke(_app(), ["rollout", str(GOLDEN), "--task", "multigoal", "--seed", "3", "--episodes", "2"])
+    assert res.exit_code == 0, res.output
+    want = Path("recordings/golden-multigoal-v1-multigoal-seed3.rrd")
+    assert (tmp_path / want).is_file()
+    assert f"open it with: rerun {want}" in res.stdout
+    rows = _series(tmp_path / want, "/reward/total")
+    ref = rollout(load_any(GOLDEN)[0], make_env("multigoal"), 2, 3)
+    assert rows.shape[0] == sum(ref.lengths)
+    assert f"{ref.returns[0]:.4g}" in res.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "mw/reach-v3"], "does not fit this task: observation space shape is [2] in the policy but [39]"),
+    (["--task", "multigoal", "--episodes", "0"], "--episodes must be >= 1 (got 0)"),
+    (["--task", "multigoal", "--episodes", "-2"], "--episodes must be >= 1 (got -2)"),
+    (["--task", "multigoal", "--rrd", "out.txt"], "--rrd must name a .rrd file"),
+    (["--task", "no-such-task"], "unknown task 'no-such-task'"),
+    (["--task", "multigoal", "--video"], "--video needs a MuJoCo task"),
+])
+def test_cli_rollout_refuses_bad_input_in_one_line_and_writes_nothing(tmp_path, args, message):
+    with _cwd(tmp_path):  # with and without --rrd (a Meta-World env takes ~2 s to build: once there)
+        results = [runner.invoke(_app(), ["rollout", str(GOLDEN), "--rrd", "x.rrd", *args])]
+        if "mw/reach-v3" not in args:
+            results.append(runner.invoke(_app(), ["rollout", str(GOLDEN), *args]))
+    for r in results:
+        assert r.exit_code == 1, r.output
+        assert message in r.stderr and r.stderr.startswith("error:") and len(r.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_rollout_refuses_a_missing_policy(tmp_path):
+    res = runner.invoke(_app(), ["rollout", str(tmp_path / "nothing"), "--task", "multigoal"])
+    assert res.exit_code == 1 and "no policy folder" in res.stderr
+
+
+# --------------------------------------------------------------------------- Meta-World (MuJoCo) + --record-every
+@pytest.fixture(scope="module")
+def mw_run(tmp_path_factory):
+    """A tiny mw/reach-v3 run with --record-every (its recordings and its entry)."""
+    root = tmp_path_factory.mktemp("mw")
+    tiny = [f"--set={s}" for s in TINY_SQL]
+    with pytest.MonkeyPatch.context() as mp, _cwd(root):
+        mp.setenv("CSQL_REGISTRY", str(root / "reg"))
+        res = runner.invoke(_app(), [
+            "train", "--task", "mw/reach-v3", "--steps", "120", "--set", "learning_starts=60", "--set",
+            "warmup_steps=60", "--eval-every", "40", "--eval-episodes", "1", "--record-every", "80", "--quiet",
+            "--name", "mwtiny", *tiny,
+        ])
+    assert res.exit_code == 0, res.output
+    return root, res
+
+
+def test_train_record_every_writes_recordings_at_evaluation_points(mw_run):
+    root, res = mw_run
+    # evaluations at 40, 80, 120: recorded at 80 (first at or after 80) and 120 (the final one)
+    got = sorted(p.name for p in (root / "recordings").iterdir())
+    assert got == ["mwtiny-step120.rrd", "mwtiny-step80.rrd"]
+    for name in got:
+        assert f"recorded recordings/{name}" in res.stdout
+        assert _series(root / "recordings" / name, "/value/q").shape == (500, 1)
+
+
+def test_periodic_recorder_rounds_to_evaluation_points_and_keeps_the_final_one(tmp_path):
+    policy, _ = load_any(GOLDEN)
+    seen = []
+    rec = PeriodicRecorder(70, lambda: make_env("multigoal"), tmp_path, "mg", 0, final_step=240,
+                           report=lambda t, s: seen.append((t, s.path.name)))
+    for t in range(40, 241, 40):  # evaluations every 40 steps
+        rec(t, policy)
+    # first evaluation at or after 70, 140, 210 (-> 80, 160, 240); 240 is also the final one
+    assert [t for t, _ in seen] == [80, 160, 240]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mg-step160.rrd", "mg-step240.rrd", "mg-step80.rrd"]
+    with pytest.raises(CsqlError, match="--record-every must be >= 1"):
+        PeriodicRecorder(0, lambda: make_env("multigoal"), tmp_path, "mg", 0)
+
+
+def test_mujoco_rollout_recording_has_the_scene_poses_and_series(mw_run, tmp_path):
+    root, _ = mw_run
+    out = tmp_path / "mw.rrd"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CSQL_REGISTRY", str(root / "reg"))
+        res = runner.invoke(_app(), ["rollout", "mwtiny", "--task", "mw/reach-v3", "--rrd", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"wrote {out}" in res.stdout
+    ents = _entities(out)
+    bodies = {e for e in ents if e.count("/") == 3 and e.startswith("/world/bodies/")}
+    geoms = {e for e in ents if e.count("/") == 4 and e.startswith("/world/bodies/")}
+    assert {"/world/bodies/right_hand", "/world/bodies/tablelink"} <= bodies
+    assert len(geoms) >= 10 and all(g.rsplit("/", 1)[0] in bodies for g in geoms)
+    rec = rdf.load_recording(str(out))
+    static = {c.entity_path for c in rec.schema().component_columns() if c.is_static}
+    assert geoms <= static and not (bodies & static)
+    assert any(c.component_name.endswith("Mesh3DIndicator") for c in rec.schema().component_columns())
+    n = 500
+    for e in ("/reward/total", "/reward/terms/reward", "/action/a0", "/action/a3", "/value/q", "/value/soft_v"):
+        v = _series(out, e)
+        assert v.shape == (n, 1) and np.isfinite(v).all(), e
+    hand = _series(out, "/world/bodies/right_hand", "Translation3D")
+    quat = _series(out, "/world/bodies/right_hand", "RotationQuat")
+    assert hand.shape == (n, 3) and quat.shape == (n, 4)
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-4)
+    eef = _series(out, "/world/eef", "Position3D")  # the hand xyz of the observation
+    assert eef.shape == (n, 3) and np.isfinite(eef).all()
+    assert np.abs(eef - hand).max() < 0.2  # the hand point is near the right_hand body
+
+
+# --------------------------------------------------------------------------- composed policy
+def test_composed_recording_has_each_constituents_q_and_the_divergence(tmp_path):
+    tiny = [f"--set={s}" for s in TINY_SQL]
+    with pytest.MonkeyPatch.context() as mp, _cwd(tmp_path):
+        mp.setenv("CSQL_REGISTRY", str(tmp_path / "reg"))
+        for task in ("point-reach-left", "point-reach-up"):
+            res = runner.invoke(_app(), ["train", "--task", task, "--steps", "120", "--set", "learning_starts=60",
+                                         "--set", "warmup_steps=60", "--eval-every", "120", "--eval-episodes", "1",
+                                         "--quiet", *tiny])
+            assert res.exit_code == 0, res.output
+        res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--fit-steps", "5",
+                                     "--bound-iterations", "1", "--eval-episodes", "0"])
+        assert res.exit_code == 0, res.output
+        task = "point-reach-left+point-reach-up"
+        outs = {}
+        for every in (0, 7):  # 0: the default, every step of these 30-step episodes
+            outs[every] = tmp_path / f"c{every}.rrd"
+            res = runner.invoke(_app(), ["rollout", task, "--task", task, "--episodes", "2", "--rrd",
+                                         str(outs[every]), "--divergence-every", str(every)])
+            assert res.exit_code == 0, res.output
+            assert f"per-state divergence every {every or 1} step(s)" in res.stdout
+    n = 60  # two 30-step episodes
+    ents = _entities(outs[0])
+    parts = sorted(e for e in ents if e.startswith("/value/q_parts/"))
+    assert parts == ["/value/q_parts/point-reach-left_1", "/value/q_parts/point-reach-up_1"]
+    q = _series(outs[0], "/value/q")
+    q_parts = [_series(outs[0], p) for p in parts]
+    assert all(v.shape == (n, 1) for v in [q, *q_parts])
+    np.testing.assert_allclose(q, 0.5 * q_parts[0] + 0.5 * q_parts[1], rtol=1e-4, atol=1e-4)  # Q_Sigma
+    gap, lemma1 = _series(outs[0], "/divergence/gap"), _series(outs[0], "/divergence/lemma1")
+    assert gap.shape == lemma1.shape == (n, 1) and np.isfinite(gap).all() and np.isfinite(lemma1).all()
+    np.testing.assert_allclose(lemma1, 2 * gap, rtol=1e-3, atol=1e-4)  # at weights 1/2 (bounds_continuous)
+    assert _series(outs[7], "/divergence/gap").shape == (math.ceil(30 / 7) * 2, 1)
+    assert _series(outs[7], "/value/q").shape == (n, 1)
+
+
+# --------------------------------------------------------------------------- a generic MuJoCo env, video
+class _BoxEnv(gym.Env):
+    """A free box pushed by a 2-D force for 6 steps: any env with mujoco_model_data() gets a scene."""
+
+    def __init__(self):
+        self.model = mujoco.MjModel.from_xml_string(SCENE_XML)
+        self.data = mujoco.MjData(self.model)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def mujoco_model_data(self):
+        return self.model, self.data
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self.t = 0
+        return self.data.xpos[1].astype(np.float32), {}
+
+    def step(self, action):
+        self.data.qfrc_applied[:2] = np.asarray(action, np.float64)
+        mujoco.mj_step(self.model, self.data)
+        self.t += 1
+        obs = self.data.xpos[1].astype(np.float32)
+        info = {"eef_pos": obs.copy(), "target": [0.0, 0.0, 0.5], "collision": self.t in (2, 3, 5),
+                "success": self.t == 4, "reward_terms": {"height": float(obs[2])}}
+        return obs, float(obs[2]), False, self.t == 6, info
+
+
+def _box_policy():
+    torch.manual_seed(0)
+    return EnergyPolicy(3, 2, (8, 8), 1.0, 0.9)
+
+
+def test_events_target_and_poses_of_a_generic_mujoco_env(tmp_path):
+    path = tmp_path / "box.rrd"
+    summary = record_rollouts(_box_policy(), _BoxEnv, 2, 0, path)
+    # collisions at steps 2-3 (one onset) and 5: two per episode; success at step 4 (row 3)
+    assert [(e["length"], e["success"], e["collisions"]) for e in summary.episodes] == [(6, True, 2)] * 2
+    rec = rdf.load_recording(str(path))
+    table = rec.view(index="step", contents="/events").select().read_all()
+    texts = [t[0] for t in table.column("/events:Text").to_pylist()]
+    steps = table.column("step").to_pylist()
+    logged = sorted(zip(steps, texts, strict=True))
+    assert (3, "episode 0: success at step 3") in logged and (9, "episode 1: success at step 3") in logged
+    assert [s for s, t in logged if "collision" in t] == [1, 4, 7, 10]
+    ents = _entities(path)
+    assert {"/world/target", "/world/bodies/box_body", "/world/bodies/box_body/visual"} <= ents
+    z = _series(path, "/world/bodies/box_body", "Translation3D")[:, 2]
+    np.testing.assert_allclose(z, _series(path, "/reward/terms/height")[:, 0], rtol=1e-6)
+
+
+def test_video_frames_are_recorded_per_step(tmp_path):
+    """In a fresh process with MUJOCO_GL=egl (MuJoCo picks its GL backend when first imported)."""
+    path = tmp_path / "video.rrd"
+    code = ("import rerun as rr; rr.set_strict_mode(True); "
+            "from tests.test_recording import _BoxEnv, _box_policy; from composable_sql.recording import "
+            f"record_rollouts; record_rollouts(_box_policy(), _BoxEnv, 1, 0, {str(path)!r}, video=True)")
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).parent.parent)
+    if res.returncode != 0 and "MuJoCo cannot render here" in res.stderr:
+        pytest.skip("no offscreen GL on this machine (the error path is tested below)")
+    assert res.returncode == 0, res.stderr[-2000:]
+    rec = rdf.load_recording(str(path))
+    table = rec.view(index="step", contents="/camera/image").select().read_all()
+    assert table.num_rows == 6 and table.column("step").to_pylist() == list(range(6))
+    if "/camera/image:Blob" in table.column_names:  # JPEG (Pillow present)
+        import io
+
+        from PIL import Image
+
+        blob = bytes(np.asarray(table.column("/camera/image:Blob").to_pylist()[0][0], np.uint8))
+        pixels = np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"))
+    else:
+        raw = np.asarray(table.column("/camera/image:ImageBuffer").to_pylist()[0][0], np.uint8)
+        pixels = raw.reshape(240, 320, 3)
+    assert pixels.shape == (240, 320, 3) and pixels.std() > 0  # a picture, not a blank frame
+
+
+def test_video_without_gl_is_a_one_line_error(tmp_path, monkeypatch):
+    def broken(*a, **k):
+        raise RuntimeError("cannot create an EGL context\nmore detail")
+
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    with pytest.raises(CsqlError, match=r"--video: MuJoCo cannot render here \(cannot create an EGL context\)"):
+        record_rollouts(_box_policy(), _BoxEnv, 1, 0, tmp_path / "v.rrd", video=True)
+    assert not (tmp_path / "v.rrd").exists()
+
+
+def test_robosuite_task_recording_has_markers_and_collision_counts(tmp_path):
+    pytest.importorskip("robosuite")
+    from composable_sql.tasks import task_names
+
+    if "avoid-obstacle" not in task_names():
+        pytest.skip("the robosuite tasks are not registered in this checkout")
+    env = make_env("avoid-obstacle")
+    torch.manual_seed(0)
+    policy = EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (16, 16), 0.1, 0.99)
+    path = tmp_path / "rs.rrd"
+    summary = record_rollouts(policy, lambda: env, 1, 0, path)
+    (ep,) = summary.episodes
+    assert "collisions" in ep and ep["length"] == summary.steps
+    ents = _entities(path)
+    assert "/world/markers/obstacle" in ents and "/world/eef" in ents
+    assert sum(e.startswith("/world/bodies/") for e in ents) > 10
+    assert _series(path, "/value/q").shape == (summary.steps, 1)
+
+
+def test_recording_carries_a_blueprint_with_the_scene_and_the_series_views(tmp_path):
+    import shutil
+
+    exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    if not Path(exe).exists():
+        pytest.skip("no rerun executable to inspect the blueprint with")
+    path = tmp_path / "bp.rrd"
+    record_rollouts(load_any(GOLDEN)[0], lambda: make_env("multigoal"), 1, 0, path)
+    out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60).stdout
+    views = {line.split(" - ")[1] for line in out.splitlines() if "columns: [ViewBlueprintIndicator]" in line}
+    assert len(views) == 5  # scene, events, reward, value, action
+    assert "/viewport" in out and "kind: Blueprint" in out
