@@ -137,7 +137,7 @@ def plot(runs: list[dict], path: Path) -> None:
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.05, 1.05)
         ax.legend(fontsize=8)
-    fig.suptitle("fine-tuning from a MaxEnt (SQL) or deterministic (DDPG) pretrained policy vs scratch; one line per seed")
+    fig.suptitle("fine-tuning from a MaxEnt (SQL) or deterministic (DDPG) pretrained init vs scratch; a line per seed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -175,6 +175,20 @@ def plot(runs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def merge(names: list[str], name: str) -> None:
+    """One result file from several partial runs (e.g. the arm tasks and Meta-World run apart)."""
+    import json
+
+    parts = [json.loads((RESULTS / f"{n}.json").read_text()) for n in names]
+    runs = [r for p in parts for r in p["runs"]]
+    payload = {"benchmark": "manipulation", "command": command(), "merged_from": [
+        {"name": n, "command": p["command"], "machine": p["machine"], "wall_s": p["wall_s"], "config": p["config"]}
+        for n, p in zip(names, parts, strict=True)], "summary": summary(runs), "runs": runs}
+    path = write_json(name, payload)
+    plot(runs, RESULTS / f"{name}.png")
+    print(f"wrote {path} and {RESULTS / (name + '.png')}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated task names")
@@ -186,7 +200,11 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="manipulation")
+    ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no training)")
     args = ap.parse_args()
+    if args.merge:
+        merge(args.merge.split(","), args.name)
+        return
 
     budgets = [int(b) for b in args.budgets.split(",") if b]
     mw_budgets = [int(b) for b in args.mw_budgets.split(",") if b]

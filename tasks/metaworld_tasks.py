@@ -8,7 +8,7 @@ frame's 18 values, goal xyz; shared by all tasks, so one policy's spaces fit eve
 actions are 4-d in [-1, 1]. ``info['success']`` is Meta-World's own flag. Episodes end by
 truncation at 500 steps (Meta-World's ``max_path_length``): never terminated.
 
-Defaults (alpha, steps) are starting points, not tuned here.
+Defaults: alpha 0.1 (0.01 learned less on reach-v3 in a 20k-step check), Polyak targets; lightly tuned on reach-v3 only.
 """
 
 from __future__ import annotations
@@ -92,6 +92,8 @@ def _resolve(name: str) -> TaskSpec | None:
         default_alpha=0.1,
         default_steps=50_000,
         reward_terms=("reward",),
+        # Polyak targets: on reach-v3 (seed 0, 20k steps) eval return 2414 vs 1895 with hard copies every 1000
+        learner_overrides={"target_tau": 0.005, "target_update_interval": 1},
         train_overrides={"eval_every": 10_000, "eval_episodes": 10},
     )
 

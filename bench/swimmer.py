@@ -1,0 +1,153 @@
+"""bench/swimmer: SQL vs DDPG on swimmer-finish, several seeds (issue 6; paper section 5.2).
+
+The swimmer earns |x speed| of its centre of mass in either direction, plus a one-off bonus
+for crossing the finish line at x = +1.5 m (composable_sql.tasks.locomotion). For each
+seed and algo: train with the task's defaults at ``--steps`` env steps (SQL at ``--alpha``),
+evaluating every ``--eval-every`` steps; then roll the final policy out ``--final-episodes``
+times (reset seeds fixed by the run seed) and record per episode the final x displacement
+and whether it crossed. A run "swims forward" when its mean final displacement is > 0 and
+"crosses" when at least half of its final episodes crossed. The paper reports all SQL runs
+forward and ~80% of DDPG runs. Writes bench/results/swimmer.json and swimmer.png.
+
+    python bench/swimmer.py --seeds 3 --steps 22000 --eval-every 5500 --alpha 0.03 --jobs 1 --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import RESULTS, command, machine, write_json  # noqa: E402
+
+TASK = "swimmer-finish"
+CURVE_KEYS = ("step", "train_wall_s", "mean_return", "forward_fraction", "crossed_fraction", "mean_x_displacement")
+
+
+def run_one(algo: str, seed: int, steps: int, threads: int, eval_every: int, alpha: float,
+            final_episodes: int) -> dict:
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(threads)
+    from composable_sql.algos import train_on_task
+    from composable_sql.evaluation import rollout
+    from composable_sql.tasks import make_env
+
+    t0 = time.perf_counter()
+    out = train_on_task(
+        TASK, algo, steps=steps, seed=seed, alpha=alpha if algo == "sql" else None,
+        train_overrides={"eval_every": eval_every, "eval_episodes": 3},
+    )
+    wall = time.perf_counter() - t0
+    final = rollout(out.policy, make_env(TASK), final_episodes, seed + 104_729, keep_paths=True)
+    disp = [float(i["x_displacement"]) for i in final.final_infos]
+    crossed = [bool(i["crossed"]) for i in final.final_infos]
+    mean_disp = float(np.mean(disp))
+    return {
+        "algo": algo,
+        "seed": seed,
+        "alpha": alpha if algo == "sql" else None,
+        "final_x_displacement": disp,
+        "mean_final_x_displacement": mean_disp,
+        "direction": "forward" if mean_disp > 0 else "backward",
+        "final_crossed": crossed,
+        "crossed": sum(crossed) * 2 >= len(crossed),
+        "final_mean_return": float(np.mean(final.returns)),
+        "train_episodes": len(out.result.episodes),
+        "train_episodes_crossed": sum(bool(e["success"]) for e in out.result.episodes),
+        "wall_s": round(wall, 1),
+        "curve": [{k: r[k] for k in CURVE_KEYS} for r in out.result.curve],
+        # x of the centre of mass along each final episode (obs[0]), every 10th step, for the figure
+        "x_paths": [[round(float(x), 4) for x in p[::10, 0]] for p in final.paths],
+    }
+
+
+def plot(runs: list[dict], path: Path, finish_x: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    colors = {"sql": "tab:blue", "ddpg": "tab:orange"}
+    labelled: set[str] = set()
+    for r in runs:
+        c = colors.get(r["algo"], "gray")
+        for k, xs in enumerate(r["x_paths"]):
+            label = r["algo"] if (k == 0 and r["algo"] not in labelled) else None
+            labelled.add(r["algo"])
+            axes[0].plot([10 * i for i in range(len(xs))], xs, color=c, alpha=0.5, lw=1, label=label)
+        steps = [row["step"] for row in r["curve"]]
+        axes[1].plot(steps, [row["mean_return"] for row in r["curve"]], color=c, alpha=0.7,
+                     label=r["algo"] if r["seed"] == 0 else None)
+    axes[0].axhline(finish_x, color="k", ls="--", lw=1, label="finish line")
+    axes[0].set_xlabel("episode step (final policy)")
+    axes[0].set_ylabel("x of the centre of mass (m)")
+    axes[1].set_xlabel("env steps")
+    axes[1].set_ylabel("eval return (3 episodes)")
+    for ax in axes:
+        ax.legend()
+        ax.grid(alpha=0.3)
+    fig.suptitle("swimmer-finish: SQL vs DDPG, every run's final episodes / learning curves")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=22_000)
+    ap.add_argument("--eval-every", type=int, default=5500)
+    ap.add_argument("--alpha", type=float, default=0.03, help="SQL temperature (the task's default)")
+    ap.add_argument("--final-episodes", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=1, help="parallel processes (each gets threads)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--algos", default="sql,ddpg")
+    args = ap.parse_args()
+    from composable_sql.tasks.locomotion import FINISH_BONUS, FINISH_X
+
+    algos = args.algos.split(",")
+    jobs = [(a, s) for s in range(args.seeds) for a in algos]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as pool:
+        futs = [pool.submit(run_one, a, s, args.steps, args.threads, args.eval_every, args.alpha,
+                            args.final_episodes) for a, s in jobs]
+        runs = [f.result() for f in futs]
+    summary = {}
+    for algo in algos:
+        rs = [r for r in runs if r["algo"] == algo]
+        summary[algo] = {
+            "runs": len(rs),
+            "forward_fraction": sum(r["direction"] == "forward" for r in rs) / len(rs),
+            "crossed_fraction": sum(r["crossed"] for r in rs) / len(rs),
+            "forward_and_crossed_fraction": sum(r["direction"] == "forward" and r["crossed"] for r in rs) / len(rs),
+            "mean_final_x_displacement_per_seed": [round(r["mean_final_x_displacement"], 3) for r in rs],
+            "train_episodes_crossed_per_seed": [r["train_episodes_crossed"] for r in rs],
+        }
+    payload = {
+        "benchmark": "swimmer",
+        "command": command(),
+        "machine": machine(),
+        "config": {"task": TASK, "steps": args.steps, "eval_every": args.eval_every, "eval_episodes": 3,
+                   "final_episodes": args.final_episodes, "sql_alpha": args.alpha, "jobs": args.jobs,
+                   "threads_per_job": args.threads, "finish_x": FINISH_X, "finish_bonus": FINISH_BONUS,
+                   "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)"},
+        "summary": summary,
+        "runs": runs,
+        "total_wall_s": round(time.perf_counter() - t0, 1),
+    }
+    path = write_json("swimmer", payload)
+    plot(runs, RESULTS / "swimmer.png", FINISH_X)
+    for algo, s in summary.items():
+        print(f"{algo}: forward {s['forward_fraction']:.2f}, crossed {s['crossed_fraction']:.2f}, "
+              f"displacement per seed {s['mean_final_x_displacement_per_seed']}")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
