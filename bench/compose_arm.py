@@ -34,7 +34,9 @@ from bench.common import RESULTS, command, machine, write_json  # noqa: E402
 
 REACH, AVOID = "reach-left", "avoid-obstacle"
 COMBINED = f"{REACH}+{AVOID}"
-POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "scratch on combined")
+POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "composed (sum)", "scratch on combined")
+"""composed: Q_Sigma = (Q_reach + Q_avoid) / 2, the mean (DESIGN §2, the combined task's reward is the mean);
+composed (sum): weights (1, 1), the reference code's plain sum = the same policy as the mean at alpha / 2."""
 
 
 def evaluate(policy, episodes: int, seed: int) -> dict:
@@ -91,6 +93,8 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     t0 = time.perf_counter()
     fit = fit_composed_sampler(composed, states, fit_steps, seed=seed)
     fit_wall = time.perf_counter() - t0
+    summed = compose(parts, [1.0, 1.0], seed=seed)
+    fit_composed_sampler(summed, states, fit_steps, seed=seed)
     trans = {k: np.concatenate([trained[REACH].replay_transitions[k], trained[AVOID].replay_transitions[k]])
              for k in ("obs", "act", "next_obs", "terminated")}
     env = make_env(COMBINED)
@@ -98,7 +102,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     t0 = time.perf_counter()
     bounds = bound_report(composed, trans, states, s0, seed=seed)
     bounds_wall = time.perf_counter() - t0
-    policies = dict(zip(POLICIES, (parts[0], parts[1], composed, trained[COMBINED].policy), strict=True))
+    policies = dict(zip(POLICIES, (parts[0], parts[1], composed, summed, trained[COMBINED].policy), strict=True))
     evals, recordings = {}, {}
     for label, pol in policies.items():
         evals[label] = evaluate(pol, episodes, seed)
@@ -111,7 +115,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "seed": seed,
         "steps": {REACH: n, AVOID: n_avoid, COMBINED: n + n_avoid},
         "train_wall_s": wall,
-        "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "final_loss": getattr(fit, "final_loss", None)},
+        "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "last": fit.curve[-1] if fit.curve else None},
         "bounds": bounds,
         "bounds_wall_s": round(bounds_wall, 1),
         "eval": {k: {a: b for a, b in v.items() if a != "paths"} for k, v in evals.items()},
@@ -124,7 +128,8 @@ def _record(policy, label: str) -> str:
     from composable_sql.recording import record_rollouts
     from composable_sql.tasks import make_env
 
-    path = RESULTS / f"compose_arm_{label.split()[0].replace('-', '_')}.rrd"
+    slug = label.replace("(", "").replace(")", "").replace(" ", "_").replace("-", "_")
+    path = RESULTS / f"compose_arm_{slug}.rrd"
     record_rollouts(policy, lambda: make_env(COMBINED), episodes=1, seed=0, path=path)
     return str(path.relative_to(RESULTS.parent.parent))
 
@@ -167,7 +172,7 @@ def plot(seeds: list[dict], path: Path) -> None:
     xs = np.arange(len(POLICIES))
     ax.bar(xs - 0.2, [rates[k]["success_rate"] for k in POLICIES], 0.4, label="success")
     ax.bar(xs + 0.2, [rates[k]["collision_rate"] for k in POLICIES], 0.4, label="collision")
-    ax.set_xticks(xs, [k.split()[0] for k in POLICIES], rotation=20, fontsize=8)
+    ax.set_xticks(xs, [k.replace(" on combined", "").replace(" alone", "") for k in POLICIES], rotation=25, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
     ax.set_title(f"rates over {len(seeds)} seeds", fontsize=10)

@@ -1,0 +1,135 @@
+"""mw-explore and mw-reach-left (composable_sql.tasks.metaworld_variants): spaces, seeding, ends, rewards, goals."""
+
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from composable_sql.spaces import space_to_json
+from composable_sql.tasks import get_task, make_env
+from composable_sql.tasks.metaworld_variants import (
+    LEFT_GOAL_HIGH,
+    LEFT_GOAL_LOW,
+    WORKSPACE_HIGH,
+    explore_terms,
+    outside_distance,
+)
+
+TASKS = ["mw-explore", "mw-reach-left"]
+ACTIONS = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
+
+
+def trajectory(name: str, seed: int) -> np.ndarray:
+    env = make_env(name)
+    obs, _ = env.reset(seed=seed)
+    return np.array([obs] + [env.step(a)[0] for a in ACTIONS])
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_variant_passes_check_env(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded Box warnings: the Sawyer state has no bounds
+        check_env(make_env(name).unwrapped, skip_render_check=True)
+
+
+def test_variants_share_the_spaces_of_every_metaworld_task():
+    mw = make_env("mw/reach-v3")  # slow to build (MT1's 50 goals): once for both variants
+    for name in TASKS:
+        env = make_env(name)
+        assert space_to_json(env.observation_space) == space_to_json(mw.observation_space)
+        assert space_to_json(env.action_space) == space_to_json(mw.action_space)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_reset_seed_reproduces_the_episode_and_picks_the_goal(name):
+    a, b, c = trajectory(name, 3), trajectory(name, 3), trajectory(name, 4)
+    assert a.dtype == np.float32 and a.shape == (41, 39)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a[0, 36:39], c[0, 36:39])  # another seed, another (observable) goal
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_horizon_truncates_at_500_and_never_terminates(name):
+    env, spec = make_env(name), get_task(name)
+    env.reset(seed=1)
+    flags = [env.step(ACTIONS[i % len(ACTIONS)])[1:5] for i in range(500)]
+    assert not any(term for _, term, _, _ in flags)
+    assert [trunc for _, _, trunc, _ in flags] == [False] * 499 + [True]
+    for reward, _, _, info in flags:
+        assert set(info["reward_terms"]) == set(spec.reward_terms)
+        assert sum(info["reward_terms"].values()) == pytest.approx(reward, abs=1e-9)
+
+
+def test_reach_left_goals_lie_on_the_left_and_are_observed():
+    env = make_env("mw-reach-left")
+    goals = []
+    for seed in range(12):
+        obs, _ = env.reset(seed=seed)
+        goal = np.asarray(env.unwrapped._env._target_pos)
+        np.testing.assert_allclose(obs[36:39], goal, atol=1e-6)
+        goals.append(goal)
+    goals = np.array(goals)
+    assert np.all(goals >= LEFT_GOAL_LOW - 1e-9) and np.all(goals <= LEFT_GOAL_HIGH + 1e-9)
+    assert goals[:, 0].max() <= -0.1 and np.ptp(goals[:, 0]) > 0.05  # left, and spread over the box
+
+
+def test_reach_left_success_when_the_hand_reaches_the_goal():
+    env = make_env("mw-reach-left")
+    obs, _ = env.reset(seed=5)
+    success = False
+    for _ in range(200):  # a scripted reach: move the hand straight at the goal
+        delta = obs[36:39] - obs[0:3]
+        obs, reward, _, _, info = env.step(np.append(np.clip(delta * 100, -1, 1), 0.0).astype(np.float32))
+        success = success or info["success"]
+    assert success and reward > 5.0
+
+
+def test_outside_distance_is_zero_inside_and_euclidean_outside():
+    assert outside_distance(np.array([0.0, 0.6, 0.2])) == 0.0
+    assert outside_distance(np.array([0.4, 0.6, 0.2])) == pytest.approx(0.1)
+    assert outside_distance(np.array([0.33, 0.6, 0.39])) == pytest.approx(np.hypot(0.03, 0.04))
+
+
+def test_explore_terms_pay_the_same_for_every_direction_of_motion():
+    rng = np.random.default_rng(0)
+    start = np.array([0.0, 0.6, 0.2])
+    speeds = [explore_terms(start, start + 0.01 * d / np.linalg.norm(d))["hand_speed"] for d in rng.normal(size=(8, 3))]
+    np.testing.assert_allclose(speeds, 1.0)  # 1 cm per step, whichever way
+
+
+def test_explore_rewards_motion_and_penalises_leaving_the_workspace():
+    env = make_env("mw-explore")
+    env.reset(seed=0)
+    info = env.step(np.zeros(4, np.float32))[4]
+    assert info["reward_terms"]["hand_speed"] < 0.2  # standing still earns (almost) nothing
+    push_x = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+    speeds, penalties, xs = [], [], []
+    for _ in range(60):  # mocap +1 cm per step in x: from x ~ 0 past the box edge at x = 0.3
+        info = env.step(push_x)[4]
+        speeds.append(info["reward_terms"]["hand_speed"])
+        penalties.append(info["reward_terms"]["outside_penalty"])
+        xs.append(info["hand_pos"][0])
+    assert np.mean(speeds[5:25]) > 0.5  # moving at ~1 cm per step is paid ~1 per step
+    assert xs[-1] > WORKSPACE_HIGH[0] + 0.1 and info["outside"]
+    assert penalties[-1] == pytest.approx(-100 * outside_distance(info["hand_pos"]))
+    assert penalties[-1] < -10 and all(p == 0 for p, x in zip(penalties, xs, strict=True) if x <= 0.29)
+
+
+def test_a_policy_pretrained_on_mw_explore_runs_on_mw_reach_left(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from composable_sql.cli.main import app
+
+    runner, out = CliRunner(), tmp_path / "explore"
+    res = runner.invoke(app, [
+        "train", "--task", "mw-explore", "--steps", "120", "--out", str(out), "--quiet", "--eval-episodes", "1",
+        "--set", "hidden=16,16", "--set", "batch_size=16", "--set", "kernel_particles=4", "--set",
+        "value_particles=4", "--set", "learning_starts=60", "--set", "warmup_steps=60",
+    ])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["eval", str(out), "--task", "mw-reach-left", "--episodes", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["mean_length"] == 500
