@@ -18,6 +18,7 @@ manipulation.png (success and return vs env steps and vs wall time, one column p
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -177,9 +178,14 @@ def plot(runs: list[dict], path: Path) -> None:
 
 def merge(names: list[str], name: str) -> None:
     """One result file from several partial runs (e.g. the arm tasks and Meta-World run apart)."""
-    import json
-
-    parts = [json.loads((RESULTS / f"{n}.json").read_text()) for n in names]
+    parts = []
+    for n in names:
+        if n.endswith(".partial"):  # runs that finished before the benchmark was stopped
+            rows = [json.loads(line) for line in (RESULTS / f"{n}.jsonl").read_text().splitlines() if line]
+            parts.append({"command": "(interrupted run; finished runs only)", "machine": machine(), "wall_s": None,
+                          "config": {"partial": True}, "runs": rows})
+        else:
+            parts.append(json.loads((RESULTS / f"{n}.json").read_text()))
     runs = [r for p in parts for r in p["runs"]]
     payload = {"benchmark": "manipulation", "command": command(), "merged_from": [
         {"name": n, "command": p["command"], "machine": p["machine"], "wall_s": p["wall_s"], "config": p["config"]}
@@ -200,7 +206,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="manipulation")
-    ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no training)")
+    ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no training); "
+                    "NAME.partial.jsonl files (runs finished before an interruption) are accepted too")
     args = ap.parse_args()
     if args.merge:
         merge(args.merge.split(","), args.name)
@@ -214,11 +221,17 @@ def main() -> None:
         for learner in args.learners.split(","):
             for seed in range(args.seeds):
                 jobs.append((learner, task, seed, points, args.eval_episodes, args.threads))
-    # longest first, so the two workers finish together
-    jobs.sort(key=lambda j: -j[3][-1] * (1.6 if j[0] == "sb3_sac" else 1.0))
+    # task by task, seed by seed, both learners side by side: an interrupted run still has pairs
+    jobs.sort(key=lambda j: (args.tasks.split(",").index(j[1]), j[2]))
     t0 = time.perf_counter()
+    partial = RESULTS / f"{args.name}.partial.jsonl"  # one line per finished run, written as runs finish
+    partial.write_text("")
+    runs = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        runs = list(pool.map(_job, jobs))
+        for row in pool.map(_job, jobs):
+            runs.append(row)
+            with partial.open("a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
     payload = {
         "benchmark": "manipulation",
         "command": command(),

@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from composable_sql.errors import CsqlError
@@ -82,11 +83,11 @@ def _fmt(v) -> str:
 
 
 def _summary(card: dict, entry) -> None:
-    table = Table(title=f"composed {entry.ref}", show_header=True)
+    table = Table(title=escape(f"composed {entry.ref}"), show_header=True)
     table.add_column("")
     table.add_column("value", justify="right")
     for p in card["parents"]:
-        table.add_row(f"parent {p['ref']}", f"weight {p['weight']:.4g} (task {p['task']})")
+        table.add_row(escape(f"parent {p['ref']}"), escape(f"weight {p['weight']:.4g} (task {p['task']})"))
     fit = card.get("fit") or {}
     if fit:
         warm = f", warm start {fit['warm_start']}" if fit.get("warm_start") else ""
@@ -107,18 +108,18 @@ def _summary(card: dict, entry) -> None:
                               f"{_fmt(f['d_gap']['start_mean_over_pi'])} / {_fmt(f['d_lemma1']['start_mean_over_pi'])}")
         table.add_row("units", "reward units")
     elif b:
-        table.add_row("bounds", b.get("reason", "not available"))
+        table.add_row("bounds", escape(str(b.get("reason", "not available"))))
     m = card.get("metrics") or {}
     if m:
         shown = {k: v for k, v in m.items() if k not in ("task", "episodes") and not isinstance(v, dict)}
-        table.add_row(f"eval on {m['task']} ({m['episodes']} episodes)",
-                      ", ".join(f"{k} {_fmt(v)}" for k, v in shown.items()))
+        table.add_row(escape(f"eval on {m['task']} ({m['episodes']} episodes)"),
+                      escape(", ".join(f"{k} {_fmt(v)}" for k, v in shown.items())))
     else:
         table.add_row("eval", "no combined task is known for these parents")
     out_console.print(table)
-    out_console.print(f"saved [bold]{entry.ref}[/bold] ({entry.path})")
+    out_console.print(f"saved [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})", highlight=False)
     if m:
-        out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}")
+        out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}", markup=False, highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from composable_sql.errors import CsqlError
 
@@ -74,7 +75,7 @@ def finetune(
             "update will happen (lower it with --set learning_starts=N)", highlight=False, soft_wrap=True,
         )
     for note in plan.init.notes:
-        err_console.print(f"note: {note}", highlight=False, soft_wrap=True)
+        err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
     if quiet:
         out = run_finetune(plan)
     else:
@@ -83,14 +84,15 @@ def finetune(
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = finetuned_card(plan, out, command)
     entry = reg.save(name, out.policy, card, out.replay_states, out.replay_transitions)
-    _print_metrics(out.result.final, f"fine-tuned {plan.init.parent['ref']} on {task} after {out.result.steps} steps")
+    shown_init = plan.init.parent.get("ref") or plan.init.ref
+    _print_metrics(out.result.final, f"fine-tuned {shown_init} on {task} after {out.result.steps} steps")
     bank = "" if sch.noise_samples is None else \
         f", noise bank {sch.noise_samples} -> {sch.noise_samples_final or sch.noise_samples}"
     out_console.print(f"schedule: alpha {sch.alpha_start:g} -> {sch.alpha_final:g} over {sch.anneal_steps} "
                       f"gradient steps{bank}", highlight=False)
-    out_console.print(f"saved [bold]{entry.ref}[/bold] ({entry.path})")
+    out_console.print(f"saved [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})", highlight=False)
     shown = entry.ref if registry is None else entry.path
-    out_console.print(f"evaluate: csql eval {shown} --task {task}", highlight=False)
+    out_console.print(f"evaluate: csql eval {shown} --task {task}", markup=False, highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from composable_sql.errors import CsqlError
@@ -36,14 +37,14 @@ def cli_errors(fn):
         except (typer.Exit, typer.Abort, KeyboardInterrupt):
             raise
         except CsqlError as e:
-            err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except Exception as e:  # noqa: BLE001 - the last line of defence: one line, not a trace
             if os.environ.get("CSQL_DEBUG"):
                 raise
             msg = str(e).splitlines()[0] if str(e) else ""
             err_console.print(
-                f"[red]error:[/red] {type(e).__name__}: {msg} (set CSQL_DEBUG=1 for a traceback)",
+                f"[red]error:[/red] {type(e).__name__}: {escape(msg)} (set CSQL_DEBUG=1 for a traceback)",
                 highlight=False,
                 soft_wrap=True,
             )
@@ -110,7 +111,7 @@ def train(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
     record_every: Annotated[int, typer.Option(
         help="Write a Rerun recording of one evaluation episode every K env steps, at evaluation points, "
-             "to recordings/<name>-step<t>.rrd (0: never).")] = 0,
+             "to recordings/<name>-seed<S>-step<t>.rrd (0: never).")] = 0,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
     from composable_sql.algos import prepare, train_on_task
@@ -177,10 +178,11 @@ def train(
         path, png, saved = entry.path, "plot.png", f"{entry.ref} ({entry.path})"
         shown = entry.ref if registry is None else path
     _print_metrics(result.result.final, f"{algo} on {task} after {result.result.steps} steps")
-    out_console.print(f"saved [bold]{saved}[/bold]")
-    out_console.print(f"evaluate: csql eval {shown} --task {task}")
+    out_console.print(f"saved [bold]{escape(saved)}[/bold]", highlight=False, soft_wrap=True)
+    out_console.print(f"evaluate: csql eval {shown} --task {task}", markup=False, highlight=False, soft_wrap=True)
     if task == "multigoal" or spec.action == "discrete":
-        out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}")
+        out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}", markup=False, highlight=False,
+                          soft_wrap=True)
 
 
 def _recorder(every: int, task: str, spec, name: str, tcfg):
@@ -191,19 +193,34 @@ def _recorder(every: int, task: str, spec, name: str, tcfg):
         return None
     if spec.action != "continuous":
         raise CsqlError(f"--record-every records continuous tasks; {task!r} has {spec.action} actions")
+    import tempfile
+
     from composable_sql.recording import PeriodicRecorder
     from composable_sql.tasks import make_env
 
+    folder = Path("recordings")
+    try:  # before any training: a folder we cannot write to is a one-line error now, not a lost run later
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise CsqlError(f"--record-every: cannot write recordings to {folder}/ ({e.strerror or e})") from None
+
     def report(t, summary):
         out_console.print(f"step {t}: recorded {summary.path} (open it with: rerun {summary.path})",
-                          highlight=False, soft_wrap=True)
+                          markup=False, highlight=False, soft_wrap=True)
 
-    return PeriodicRecorder(every, lambda: make_env(task), Path("recordings"), name,
-                            tcfg.seed + 7919, final_step=tcfg.steps, report=report)
+    def on_error(t, e):
+        msg = str(e).splitlines()[0] if str(e) else ""
+        err_console.print(f"warning: step {t}: recording failed ({type(e).__name__}: {msg}); training goes on",
+                          markup=False, highlight=False, soft_wrap=True)
+
+    return PeriodicRecorder(every, lambda: make_env(task), folder, f"{name}-seed{tcfg.seed}",
+                            tcfg.seed + 7919, final_step=tcfg.steps, report=report, on_error=on_error)
 
 
 def _print_metrics(metrics: dict, title: str) -> None:
-    table = Table(title=title, show_header=True)
+    table = Table(title=escape(title), show_header=True)
     table.add_column("metric")
     table.add_column("value", justify="right")
     for k, v in metrics.items():
@@ -211,7 +228,7 @@ def _print_metrics(metrics: dict, title: str) -> None:
             v = f"{v:.4g}"
         elif isinstance(v, dict):
             v = ", ".join(f"{a}: {b}" for a, b in v.items())
-        table.add_row(k, str(v))
+        table.add_row(escape(str(k)), escape(str(v)))
     out_console.print(table)
 
 
@@ -282,7 +299,7 @@ def plot(
         plot_discrete(policy, env, output, episodes=episodes, seed=seed)
     else:
         raise CsqlError(f"no plot is defined for task {spec.name!r} yet")
-    out_console.print(f"wrote {output}")
+    out_console.print(f"wrote {output}", markup=False, highlight=False, soft_wrap=True)
 
 
 # --------------------------------------------------------------------------- info

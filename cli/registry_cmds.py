@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from composable_sql.errors import CsqlError
@@ -65,16 +66,16 @@ def list_cmd(
         typer.echo(json.dumps(rows))
         return
     if not rows:
-        out_console.print(f"no entries in {reg.root}")
+        out_console.print(f"no entries in {reg.root}", markup=False, highlight=False)
         return
-    table = Table("entry", "kind", "task", "algo", "alpha", "size", "created", title=str(reg.root))
+    table = Table("entry", "kind", "task", "algo", "alpha", "size", "created", title=escape(str(reg.root)))
     for r in rows:
         alpha = r.get("alpha")
-        table.add_row(
+        table.add_row(*map(escape, (
             r["ref"], str(r.get("kind") or "?"), str(r.get("task") or ""), str(r.get("algo") or ""),
             "" if alpha is None else f"{alpha:g}", _size(r["size_bytes"]),
             str(r.get("created") or r.get("error", "")),
-        )
+        )))
     out_console.print(table)
 
 
@@ -92,22 +93,24 @@ def show_cmd(
     if as_json:
         typer.echo(json.dumps({**card, "path": str(path)}))
         return
-    table = Table("field", "value", title=f"{card['name']}@{card['version']}", show_header=False)
-    table.add_row("path", str(path))
+    table = Table("field", "value", title=escape(f"{card['name']}@{card['version']}"),
+                  show_header=False)
+    table.add_row("path", escape(str(path)))
     for key in ("kind", "task", "algo", "reward_terms", "alpha", "gamma", "seed", "train_steps", "parents",
                 "policy_class", "networks", "metrics", "command", "created"):
         if card.get(key) not in (None, [], {}):
             value = card[key]
             if isinstance(value, dict):
                 value = ", ".join(f"{k}: {_short(v)}" for k, v in value.items())
-            table.add_row(key, _short(value))
+            table.add_row(key, escape(_short(value)))
     for key in ("observation_space", "action_space"):
         space = card.get(key) or {}
-        table.add_row(key, f"{space.get('type')} {space.get('shape', space.get('n'))}")
+        table.add_row(key, escape(f"{space.get('type')} {space.get('shape', space.get('n'))}"))
     table.add_row("git commit", str((card.get("code_version") or {}).get("git_commit")))
     for fname, digest in (card.get("files") or {}).items():
         f = path / fname
-        table.add_row(fname, f"{_size(f.stat().st_size) if f.is_file() else 'MISSING'}  sha256 {digest[:16]}...")
+        size = _size(f.stat().st_size) if f.is_file() else "MISSING"
+        table.add_row(escape(fname), f"{size}  sha256 {digest[:16]}...")
     out_console.print(table)
 
 
@@ -129,13 +132,13 @@ def verify_cmd(
     reg = _registry(registry)
     results = reg.verify(ref)
     if not results:
-        out_console.print(f"no entries in {reg.root}")
+        out_console.print(f"no entries in {reg.root}", markup=False, highlight=False)
         return
     for r, ok, msg in results:
         if ok:
-            out_console.print(f"[green]ok[/green]    {r}", highlight=False)
+            out_console.print(f"[green]ok[/green]    {escape(str(r))}", highlight=False)
         else:
-            out_console.print(f"[red]FAIL[/red]  {r}: {msg}", highlight=False, soft_wrap=True)
+            out_console.print(f"[red]FAIL[/red]  {escape(str(r))}: {escape(str(msg))}", highlight=False, soft_wrap=True)
     bad = sum(not ok for _, ok, _ in results)
     if bad:
         raise CsqlError(f"{bad} of {len(results)} entries failed verification in {reg.root}")
@@ -149,7 +152,7 @@ def rm_cmd(
 ):
     """Delete one version of an entry (a bare name is refused)."""
     entry = _registry(registry).remove(ref)
-    out_console.print(f"removed {entry.ref} ({entry.path})", highlight=False)
+    out_console.print(f"removed {entry.ref} ({entry.path})", markup=False, highlight=False)
 
 
 @registry_app.command("export")
@@ -164,7 +167,8 @@ def export_cmd(
     reg = _registry(registry)
     card = reg.show(ref)
     path = reg.export(ref, output, overwrite=overwrite)
-    out_console.print(f"wrote {path} ({card['name']}@{card['version']}, {_size(path.stat().st_size)})", highlight=False)
+    out_console.print(f"wrote {path} ({card['name']}@{card['version']}, {_size(path.stat().st_size)})",
+                      markup=False, highlight=False)
 
 
 @registry_app.command("import")
@@ -176,4 +180,5 @@ def import_cmd(
 ):
     """Add a .pt export as a new entry (checked in full first; pickled objects are refused)."""
     entry = _registry(registry).import_(file, name=name)
-    out_console.print(f"imported {file} as [bold]{entry.ref}[/bold] ({entry.path})", highlight=False)
+    out_console.print(f"imported {escape(str(file))} as [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})",
+                      highlight=False)

@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from composable_sql.errors import CsqlError
@@ -40,6 +41,7 @@ def rollout(
     divergence_every: Annotated[int, typer.Option(
         help="Composed policies: per-state divergence every K steps (0: at most 50 states per episode).")] = 0,
     value_samples: Annotated[int, typer.Option(help="Uniform actions per state for the recorded V(s).")] = 64,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing recording file.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
 ):
@@ -73,11 +75,13 @@ def rollout(
     check_spaces(card, env)
     label = f"{card['name']}@{card['version']}" if card.get("name") and card.get("version") else name
     path = rrd if rrd is not None else default_recording_path(label, task, seed)
+    if path.exists() and not overwrite:
+        raise CsqlError(f"{path} already exists; choose another --rrd or pass --overwrite")
     summary = record_rollouts(
         policy, lambda: env, episodes, seed, path, deterministic=deterministic, video=video, video_every=video_every,
         divergence_every=divergence_every or None, part_names=part_names(card), value_samples=value_samples,
     )
-    table = Table("episode", "seed", "return", "length", "success", title=f"{name} on {task}")
+    table = Table("episode", "seed", "return", "length", "success", title=escape(f"{name} on {task}"))
     with_collisions = any("collisions" in e for e in summary.episodes)
     if with_collisions:
         table.add_column("collisions", justify="right")
@@ -91,8 +95,8 @@ def rollout(
     )
     if summary.divergence_every is not None:
         out_console.print(f"per-state divergence every {summary.divergence_every} step(s)")
-    out_console.print(f"wrote [bold]{summary.path}[/bold]", highlight=False, soft_wrap=True)
-    out_console.print(f"open it with: rerun {summary.path}", highlight=False, soft_wrap=True)
+    out_console.print(f"wrote [bold]{escape(str(summary.path))}[/bold]", highlight=False, soft_wrap=True)
+    out_console.print(f"open it with: rerun {summary.path}", markup=False, highlight=False, soft_wrap=True)
 
 
 def register(app: typer.Typer) -> None:

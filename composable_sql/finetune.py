@@ -225,6 +225,8 @@ def load_init(ref: str | Path, registry=None, device: str = "cpu") -> Init:
         folder = reg.resolve(text)
         parent.update(source="registry", path=str(folder), registry=str(reg.root))
         parent["ref"] = f"{card.get('name') or text.split('@')[0]}@{card.get('version') or folder.name}"
+    if parent["ref"] is None:  # a plain policy folder (or an unnamed .pt): its path names it
+        parent["ref"] = parent["path"]
     converted, notes = as_energy_policy(policy, card, text)
     return Init(text, converted, card, parent, notes)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 
@@ -19,7 +20,7 @@ def training_progress(total: int, description: str, console: Console | None = No
         TimeRemainingColumn(),
     ]
     with Progress(*columns, console=console or Console(stderr=True), transient=False) as bar:
-        task = bar.add_task(description, total=total, stats="")
+        task = bar.add_task(escape(description), total=total, stats="")
 
         def update(step: int, stats: dict) -> None:
             parts = [f"{stats['steps_per_s']:.0f} steps/s"]

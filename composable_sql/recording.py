@@ -18,6 +18,7 @@ episode's first step.
 from __future__ import annotations
 
 import math
+import os
 import time
 import uuid
 from collections.abc import Callable
@@ -261,8 +262,11 @@ def record_rollouts(
     scene = MujocoScene(model_data[0]) if model_data is not None else None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
-    rec.save(path, default_blueprint=_blueprint(composed, video))  # streams to the file from here on
+    rec_id = str(uuid.uuid4())
+    # written next to the target and renamed into place only on success: a failure leaves an existing file as it was
+    tmp = path.with_name(f".{path.stem}.{rec_id[:8]}.tmp.rrd")
+    rec = rr.RecordingStream(application_id, recording_id=rec_id)
+    rec.save(tmp, default_blueprint=_blueprint(composed, video))  # streams to the temp file from here on
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if scene is not None:
         scene.log_static(rec)
@@ -334,10 +338,11 @@ def record_rollouts(
         t0 = time.perf_counter()
         rec.flush(blocking=True)
         rec.disconnect()
+        os.replace(tmp, path)
         record_s += time.perf_counter() - t0
     except BaseException:
         rec.disconnect()
-        path.unlink(missing_ok=True)  # no half-written recording left behind
+        tmp.unlink(missing_ok=True)  # no half-written recording left behind; an existing ``path`` is untouched
         raise
     finally:
         if renderer is not None:
@@ -456,6 +461,9 @@ class PeriodicRecorder:
     ``every`` (so with ``every`` a multiple of ``eval_every`` exactly every ``every`` steps), and at
     the final evaluation (step ``final_step``). Each writes ``<out_dir>/<name>-step<t>.rrd`` with
     ``record_rollouts`` (1 episode, evaluation seed ``seed``) and calls ``report(t, summary)``.
+    If ``<out_dir>`` already holds recordings of ``<name>`` (an earlier run), this run's are
+    ``<name>-run<k>-step<t>.rrd`` with the smallest free k >= 2: a run never replaces another's.
+    With ``on_error``, a failed recording calls ``on_error(t, exc)`` and training goes on.
     """
 
     def __init__(
@@ -467,19 +475,31 @@ class PeriodicRecorder:
         seed: int,
         final_step: int | None = None,
         report: Callable[[int, RecordingSummary], None] | None = None,
+        on_error: Callable[[int, Exception], None] | None = None,
     ):
         if every < 1:
             raise CsqlError(f"--record-every must be >= 1 env steps (got {every})")
         self.every, self.env_fn, self.out_dir = int(every), env_fn, Path(out_dir)
         self.name, self.seed, self.final_step, self.report = name, int(seed), final_step, report
+        self.on_error = on_error
+        self.prefix = self._free_prefix()
         self.next_due = self.every
         self.written: list[Path] = []
         self._env: gym.Env | None = None
 
-    def path_at(self, t: int) -> Path:
+    def _free_prefix(self) -> str:
+        """``<name>``, or ``<name>-run<k>`` (smallest k >= 2) when ``out_dir`` has recordings of that prefix."""
         from composable_sql.mujoco_scene import entity_name
 
-        return self.out_dir / f"{entity_name(self.name, 'run')}-step{t}.rrd"
+        base = entity_name(self.name, "run")
+        prefix, k = base, 1
+        while self.out_dir.is_dir() and any(self.out_dir.glob(f"{prefix}-step*.rrd")):
+            k += 1
+            prefix = f"{base}-run{k}"
+        return prefix
+
+    def path_at(self, t: int) -> Path:
+        return self.out_dir / f"{self.prefix}-step{t}.rrd"
 
     def __call__(self, t: int, policy) -> None:
         if t < self.next_due and t != self.final_step:
@@ -488,8 +508,15 @@ class PeriodicRecorder:
         was_training = policy.training
         if self._env is None:  # built once, reused by every recording of the run
             self._env = self.env_fn()
-        summary = record_rollouts(policy.eval(), lambda: self._env, 1, self.seed, self.path_at(t))
-        policy.train(was_training)
+        try:
+            summary = record_rollouts(policy.eval(), lambda: self._env, 1, self.seed, self.path_at(t))
+        except Exception as e:  # noqa: BLE001 - with on_error, a recording never costs the training run
+            if self.on_error is None:
+                raise
+            self.on_error(t, e)
+            return
+        finally:
+            policy.train(was_training)
         self.written.append(summary.path)
         if self.report is not None:
             self.report(t, summary)

@@ -79,6 +79,21 @@ class CombinedEnv(gym.Env):
         truncated = any(bool(o[3]) for o in outs)
         return obs, total, terminated, truncated, info
 
+    def mujoco_model_data(self):
+        """The first constituent's (MjModel, MjData) for recordings; None when it has no MuJoCo scene."""
+        base = getattr(self.envs[0], "unwrapped", self.envs[0])
+        return base.mujoco_model_data() if hasattr(base, "mujoco_model_data") else None
+
+    def markers(self) -> dict:
+        """The constituents' ``markers()`` merged (the first constituent's wins on equal names)."""
+        out: dict = {}
+        for env in self.envs:
+            fn = getattr(getattr(env, "unwrapped", env), "markers", None)
+            got = fn() if fn is not None else None
+            for k, v in (got if isinstance(got, dict) else {}).items():
+                out.setdefault(k, v)
+        return out
+
 
 def split_name(name: str) -> list[str]:
     """``"a+b+c"`` -> ``["a", "b", "c"]`` (at least two non-empty parts, else a CsqlError)."""

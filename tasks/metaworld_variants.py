@@ -123,8 +123,14 @@ class MetaWorldVariantEnv(gym.Env):
             success = bool(info.get("success", 0.0))
         info = {**info, "success": success, "hand_pos": self.hand.copy(), "reward_terms": terms,
                 "outside": outside_distance(self.hand) > 0.0,
-                "hand_travel": float(np.linalg.norm(self.hand - self.hand_start))}
+                "hand_travel": float(np.linalg.norm(self.hand - self.hand_start)),
+                "eef_pos": np.asarray(obs[0:3], np.float64),  # hand xyz (for recordings)
+                "target": np.asarray(obs[36:39], np.float64)}  # goal xyz (goal-observable layout)
         return np.asarray(obs, np.float32), float(sum(terms.values())), False, False, info
+
+    def mujoco_model_data(self):
+        """(mujoco.MjModel, mujoco.MjData) of the simulation, for drawing the scene (recording.py)."""
+        return self._env.model, self._env.data
 
     def close(self) -> None:
         self._env.close()

@@ -30,6 +30,14 @@ def _app():
     return app
 
 
+@pytest.fixture
+def strict_rerun():
+    """Rerun warnings are errors inside the test, and only there (as tests/test_recording.py's fixture)."""
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(False)
+
+
 @pytest.fixture(scope="module")
 def arm_registry(tmp_path_factory):
     """Two tiny trained entries (150 env steps each, one evaluation episode) in a fresh registry."""
@@ -50,7 +58,7 @@ def test_train_saves_entries_with_the_task_card(arm_registry):
         assert "collision_rate" in card["metrics"]
 
 
-def test_compose_then_rollout_on_the_combined_task_writes_a_readable_recording(arm_registry, tmp_path):
+def test_compose_then_rollout_on_the_combined_task_writes_a_readable_recording(arm_registry, tmp_path, strict_rerun):
     res = runner.invoke(_app(), ["compose", "reach-left", "avoid-obstacle", "--registry", str(arm_registry),
                                  "--fit-steps", "5", "--eval-episodes", "1", "--bound-iterations", "1"])
     assert res.exit_code == 0, res.output
@@ -60,13 +68,14 @@ def test_compose_then_rollout_on_the_combined_task_writes_a_readable_recording(a
     assert [p["task"] for p in card["parents"]] == ["reach-left", "avoid-obstacle"]
 
     rrd = tmp_path / "composed.rrd"
-    rr.set_strict_mode(True)
     res = runner.invoke(_app(), ["rollout", str(composed), "--task", "reach-left+avoid-obstacle", "--rrd", str(rrd),
                                  "--divergence-every", "25"])
     assert res.exit_code == 0, res.output
     rec = rdf.load_recording(str(rrd))
     paths = {c.entity_path for c in rec.schema().component_columns()}
     assert "/reward/total" in paths and any(p.startswith("/value/q_parts/") for p in paths)
+    assert sum(p.startswith("/world/bodies/") for p in paths) > 10  # the arm scene (of the first constituent)
+    assert {"/world/markers/obstacle", "/world/markers/target"} <= paths
     table = rec.view(index="step", contents="/reward/total").select().read_all()
     assert table.num_rows == HORIZON  # one row per env step of the single episode
     col = next(n for n in table.column_names if n.startswith("/reward/total"))

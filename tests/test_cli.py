@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -84,6 +85,20 @@ def test_bad_arguments_give_one_line_error_and_nonzero_exit(args, message):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
     assert message in lines[0]
+
+
+@pytest.mark.parametrize("args", [
+    ["train", "--task", "[/x]"],
+    ["rollout", str(Path(__file__).parent / "golden" / "registry" / "golden-multigoal" / "1"), "--task", "[/x]"],
+    ["eval", "/no/such/[/x]/policy"],
+])
+def test_user_text_that_looks_like_rich_markup_is_printed_as_it_is(args):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 1, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.stderr
+    assert "'[/x]'" in lines[0] or "/no/such/[/x]/policy" in lines[0]
+    assert "MarkupError" not in res.stderr
 
 
 def test_eval_refuses_a_policy_of_other_spaces(trained, tmp_path):

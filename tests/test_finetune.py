@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -246,6 +247,20 @@ def test_cli_finetune_from_a_pt_export_records_the_file_and_its_hash(reg, tmp_pa
     assert policy.noise_bank_size == 4
 
 
+def test_cli_finetune_from_a_plain_policy_folder_names_the_folder(reg, tmp_path):
+    folder = tmp_path / "plain"
+    res = _invoke(["train", "--task", "point-reach-left", "--steps", "60", "--out", str(folder), "--eval-every", "60",
+                   "--eval-episodes", "1", "--quiet", *[f"--set={s}" for s in TINY_SQL], "--set=learning_starts=30",
+                   "--set=warmup_steps=30"])
+    assert res.exit_code == 0, res.output
+    res = _invoke(["finetune", "--init", str(folder), "--task", "point-reach-up", "--registry", str(reg),
+                   "--name", "from-folder", *FAST])
+    assert res.exit_code == 0, res.output
+    (p,) = Registry(reg).show("from-folder")["parents"]
+    assert p["source"] == "folder" and p["ref"] == p["path"] == str(folder.resolve())
+    assert "fine-tuned None" not in res.stdout and "fine-tuned " in res.stdout
+
+
 def test_cli_finetunes_a_ddpg_init_as_a_soft_policy(reg):
     res = _invoke(["finetune", "--init", "left-ddpg", "--task", "point-reach-left", "--registry", str(reg),
                    "--name", "ddpg-ft", *FAST])
@@ -343,7 +358,9 @@ def test_a_discrete_init_is_refused(tmp_path):
 
 def test_schedule_objects_are_the_plain_functions_and_the_card_records_them():
     s = Schedule(0.1, 0.001, 10, 32, 4)
-    assert [s.alpha()(t) for t in (0, 5, 10, 99)] == [LogLinearAlpha(0.1, 0.001, 10)(t) for t in (0, 5, 10, 99)]
+    want = [math.exp(math.log(0.1) + min(t / 10, 1.0) * (math.log(0.001) - math.log(0.1))) for t in (0, 5, 10, 99)]
+    assert [s.alpha()(t) for t in (0, 5, 10, 99)] == pytest.approx(want, rel=1e-12)
+    assert s.alpha()(5) == pytest.approx(0.01, rel=1e-12)  # half-way in log space
     assert [s.bank_size()(t) for t in range(12)] == [bank_size_schedule(32, 4, 10)(t) for t in range(12)]
     assert Schedule(0.1, 0.001, 10).bank_size() is None
     card = s.card()

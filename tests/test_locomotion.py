@@ -50,12 +50,33 @@ def test_reset_seed_reproduces_the_episode(name):
 
 @pytest.mark.parametrize("name", TASKS)
 def test_reward_terms_are_the_declared_ones_and_sum_to_the_reward(name):
+    """The terms recomputed from the positions in info (finite differences over dt) and the actions."""
     env, spec = make_env(name), get_task(name)
-    env.reset(seed=0)
+    dt = env.unwrapped.dt
+    _, prev = env.reset(seed=0)
+    crossed = False
+    torso = env.unwrapped._env.data.body("torso") if name == "ant-any" else None
     for a in actions(name, 50):
+        xy_before = torso.xpos[:2].copy() if torso is not None else None
         _, reward, terminated, _, info = env.step(a)
         assert set(info["reward_terms"]) == set(spec.reward_terms)
+        if name == "swimmer-finish":
+            v_x = (info["x_position"] - prev["x_position"]) / dt
+            newly = not crossed and info["x_position"] >= FINISH_X
+            crossed = crossed or newly
+            want = {"speed": abs(v_x), "ctrl": -1e-4 * float(np.sum(a.astype(np.float64) ** 2)),
+                    "finish_bonus": FINISH_BONUS if newly else 0.0}
+        else:
+            want = {"healthy": 0.0 if terminated else 1.0, "ctrl": -0.5 * float(np.sum(a.astype(np.float64) ** 2))}
+            if name == "ant-any":
+                # gymnasium's velocity: of the torso body's xpos (one MuJoCo substep behind qpos)
+                want["speed"] = float(np.linalg.norm(torso.xpos[:2] - xy_before)) / dt
+            else:
+                want["progress"] = (prev["goal_distance"] - info["goal_distance"]) / dt
+                want["goal_bonus"] = GOAL_BONUS if info["goal_distance"] <= 1.0 else 0.0
+        assert info["reward_terms"] == pytest.approx(want, rel=1e-6, abs=1e-9)
         assert sum(info["reward_terms"].values()) == pytest.approx(reward, abs=1e-9)
+        prev = info
         if terminated:  # random torques can flip the ant (a real end)
             break
 

@@ -12,6 +12,7 @@ from composable_sql.tasks.metaworld_variants import (
     LEFT_GOAL_HIGH,
     LEFT_GOAL_LOW,
     WORKSPACE_HIGH,
+    WORKSPACE_LOW,
     explore_terms,
     outside_distance,
 )
@@ -52,13 +53,33 @@ def test_reset_seed_reproduces_the_episode_and_picks_the_goal(name):
 @pytest.mark.parametrize("name", TASKS)
 def test_horizon_truncates_at_500_and_never_terminates(name):
     env, spec = make_env(name), get_task(name)
-    env.reset(seed=1)
-    flags = [env.step(ACTIONS[i % len(ACTIONS)])[1:5] for i in range(500)]
+    obs, _ = env.reset(seed=1)
+    inner = env.unwrapped._env
+    hand = np.array(inner.tcp_center, np.float64)
+    flags = []
+    for i in range(500):
+        a = ACTIONS[i % len(ACTIONS)]
+        before = hand
+        obs, *rest = env.step(a)
+        reward, _, _, info = rest
+        # the hand (tcp, between the fingers) read from the simulation before and after the step; obs[0:3] is
+        # the end-effector body, ~1 cm away from it, so it moves by nearly (not exactly) the same
+        hand = np.array(inner.tcp_center, np.float64)
+        assert np.linalg.norm(hand - obs[0:3]) < 0.05
+        if name == "mw-explore":
+            outside = np.maximum(np.maximum(WORKSPACE_LOW - hand, 0.0), hand - WORKSPACE_HIGH)
+            want = {"hand_speed": 100.0 * np.linalg.norm(hand - before),
+                    "outside_penalty": -100.0 * np.linalg.norm(outside)}
+        else:  # Meta-World's own reach reward of the state reached
+            want = {"reward": float(inner.compute_reward(a, obs)[0])}
+        assert info["reward_terms"] == pytest.approx(want, rel=1e-9, abs=1e-9)
+        assert sum(info["reward_terms"].values()) == pytest.approx(reward, abs=1e-9)
+        flags.append((reward, *rest[1:]))
     assert not any(term for _, term, _, _ in flags)
     assert [trunc for _, _, trunc, _ in flags] == [False] * 499 + [True]
-    for reward, _, _, info in flags:
-        assert set(info["reward_terms"]) == set(spec.reward_terms)
-        assert sum(info["reward_terms"].values()) == pytest.approx(reward, abs=1e-9)
+    assert all(set(info["reward_terms"]) == set(spec.reward_terms) for *_, info in flags)
+    if name == "mw-explore":
+        assert max(info["reward_terms"]["hand_speed"] for *_, info in flags) > 0.1  # the hand did move
 
 
 def test_reach_left_goals_lie_on_the_left_and_are_observed():
@@ -133,3 +154,18 @@ def test_a_policy_pretrained_on_mw_explore_runs_on_mw_reach_left(tmp_path):
     res = runner.invoke(app, ["eval", str(out), "--task", "mw-reach-left", "--episodes", "1", "--json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["mean_length"] == 500
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_variant_gives_recordings_the_scene_the_hand_and_the_goal(name):
+    import mujoco
+
+    env = make_env(name)
+    env.reset(seed=2)
+    obs, _, _, _, info = env.step(ACTIONS[0])
+    np.testing.assert_allclose(info["eef_pos"], obs[0:3], atol=1e-6)
+    np.testing.assert_allclose(info["target"], obs[36:39], atol=1e-6)
+    model, data = env.unwrapped.mujoco_model_data()
+    assert isinstance(model, mujoco.MjModel) and isinstance(data, mujoco.MjData)
+    hand = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hand")
+    np.testing.assert_allclose(data.xpos[hand], obs[0:3], atol=1e-5)  # the live simulation, not a copy

@@ -262,7 +262,7 @@ def test_train_record_every_writes_recordings_at_evaluation_points(mw_run):
     root, res = mw_run
     # evaluations at 40, 80, 120: recorded at 80 (first at or after 80) and 120 (the final one)
     got = sorted(p.name for p in (root / "recordings").iterdir())
-    assert got == ["mwtiny-step120.rrd", "mwtiny-step80.rrd"]
+    assert got == ["mwtiny-seed0-step120.rrd", "mwtiny-seed0-step80.rrd"]  # the training seed is in the name
     for name in got:
         assert f"recorded recordings/{name}" in res.stdout
         assert _series(root / "recordings" / name, "/value/q").shape == (500, 1)
@@ -322,8 +322,8 @@ def test_composed_recording_has_each_constituents_q_and_the_divergence(tmp_path)
                                          "--set", "warmup_steps=60", "--eval-every", "120", "--eval-episodes", "1",
                                          "--quiet", *tiny])
             assert res.exit_code == 0, res.output
-        res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--fit-steps", "5",
-                                     "--bound-iterations", "1", "--eval-episodes", "0"])
+        res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--weights", "0.3,0.7",
+                                     "--fit-steps", "5", "--bound-iterations", "1", "--eval-episodes", "0"])
         assert res.exit_code == 0, res.output
         task = "point-reach-left+point-reach-up"
         outs = {}
@@ -340,12 +340,44 @@ def test_composed_recording_has_each_constituents_q_and_the_divergence(tmp_path)
     q = _series(outs[0], "/value/q")
     q_parts = [_series(outs[0], p) for p in parts]
     assert all(v.shape == (n, 1) for v in [q, *q_parts])
-    np.testing.assert_allclose(q, 0.5 * q_parts[0] + 0.5 * q_parts[1], rtol=1e-4, atol=1e-4)  # Q_Sigma
+    np.testing.assert_allclose(q, 0.3 * q_parts[0] + 0.7 * q_parts[1], rtol=1e-4, atol=1e-4)  # Q_Sigma
     gap, lemma1 = _series(outs[0], "/divergence/gap"), _series(outs[0], "/divergence/lemma1")
     assert gap.shape == lemma1.shape == (n, 1) and np.isfinite(gap).all() and np.isfinite(lemma1).all()
-    np.testing.assert_allclose(lemma1, 2 * gap, rtol=1e-3, atol=1e-4)  # at weights 1/2 (bounds_continuous)
+    # an independent estimate: the soft values by midpoint quadrature over the action square [-1, 1]^2,
+    # at the states s_k = the point drawn at row k - 1 (rows 1..29 of each episode)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CSQL_REGISTRY", str(tmp_path / "reg"))
+        policy = load_any(task)[0]
+    eef = _series(outs[0], "/world/eef", "Position3D")
+    rows = np.r_[1:30, 31:60]
+    want_gap, want_lemma1 = _quadrature_terms(policy, eef[rows - 1, :2], (0.3, 0.7))
+    np.testing.assert_allclose(gap[rows, 0], want_gap, atol=0.15 * np.abs(want_gap).max())
+    np.testing.assert_allclose(lemma1[rows, 0], want_lemma1, atol=0.15 * np.abs(want_lemma1).max())
+    ratio = want_lemma1.mean() / want_gap.mean()  # 2 exactly at weights 1/2; not at 0.3 / 0.7
+    assert abs(ratio - 2.0) > 0.2
+    np.testing.assert_allclose(lemma1[rows, 0].mean() / gap[rows, 0].mean(), ratio, rtol=0.02)
     assert _series(outs[7], "/divergence/gap").shape == (math.ceil(30 / 7) * 2, 1)
     assert _series(outs[7], "/value/q").shape == (n, 1)
+
+
+def _quadrature_terms(policy, obs: np.ndarray, weights, grid: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """g(s) = sum_i w_i V_i - V_Sigma and sum_i V_i - n V_mean with V = alpha log INT exp(Q / alpha) da on a grid."""
+    centres = (np.arange(grid) + 0.5) / grid * 2.0 - 1.0
+    acts = np.stack(np.meshgrid(centres, centres, indexing="ij"), -1).reshape(-1, 2)
+    with torch.no_grad():
+        o = torch.as_tensor(obs, dtype=torch.float32)
+        a = torch.as_tensor(acts, dtype=torch.float32).expand(len(obs), -1, -1)
+        parts = policy.q_parts(o, a).double()  # [n, B, G*G]
+    alpha, log_da = float(policy.alpha), math.log((2.0 / grid) ** 2)
+
+    def soft_v(q):
+        return (alpha * (torch.logsumexp(q / alpha, -1) + log_da)).numpy()
+
+    w = torch.tensor(weights, dtype=torch.float64)
+    v_i = np.stack([soft_v(p) for p in parts])
+    v_sigma = soft_v(torch.einsum("n,nbm->bm", w, parts))
+    v_mean = soft_v(parts.mean(0))
+    return (np.asarray(weights)[:, None] * v_i).sum(0) - v_sigma, v_i.sum(0) - len(weights) * v_mean
 
 
 # --------------------------------------------------------------------------- a generic MuJoCo env, video
@@ -451,7 +483,9 @@ def test_robosuite_task_recording_has_markers_and_collision_counts(tmp_path):
     path = tmp_path / "rs.rrd"
     summary = record_rollouts(policy, lambda: env, 1, 0, path)
     (ep,) = summary.episodes
-    assert "collisions" in ep and ep["length"] == summary.steps
+    from composable_sql.tasks import get_task
+
+    assert "collisions" in ep and ep["length"] == summary.steps == get_task("avoid-obstacle").horizon
     ents = _entities(path)
     assert "/world/markers/obstacle" in ents and "/world/eef" in ents
     assert sum(e.startswith("/world/bodies/") for e in ents) > 10
@@ -470,3 +504,108 @@ def test_recording_carries_a_blueprint_with_the_scene_and_the_series_views(tmp_p
     views = {line.split(" - ")[1] for line in out.splitlines() if "columns: [ViewBlueprintIndicator]" in line}
     assert len(views) == 5  # scene, events, reward, value, action
     assert "/viewport" in out and "kind: Blueprint" in out
+
+
+# --------------------------------------------------------------------------- existing files, failures, combined scenes
+def test_cli_rollout_refuses_an_existing_recording_without_overwrite_and_keeps_it(tmp_path):
+    with _cwd(tmp_path):
+        args = ["rollout", str(GOLDEN), "--task", "multigoal", "--seed", "3"]
+        assert runner.invoke(_app(), args).exit_code == 0
+        want = tmp_path / "recordings" / "golden-multigoal-v1-multigoal-seed3.rrd"
+        before = want.read_bytes()
+        (tmp_path / "mine.rrd").write_bytes(b"not yours")
+        for extra, named in (([], "recordings/golden-multigoal-v1-multigoal-seed3.rrd"), (["--rrd", "mine.rrd"],
+                                                                                          "mine.rrd")):
+            res = runner.invoke(_app(), [*args, *extra])
+            assert res.exit_code == 1, res.output
+            assert res.stderr.startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+            assert named in res.stderr and "--overwrite" in res.stderr
+        assert want.read_bytes() == before and (tmp_path / "mine.rrd").read_bytes() == b"not yours"
+        res = runner.invoke(_app(), [*args, "--rrd", "mine.rrd", "--overwrite"])
+        assert res.exit_code == 0, res.output
+    assert _series(tmp_path / "mine.rrd", "/reward/total").shape[0] > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.rrd", "recordings"]  # no temp file left
+
+
+class _FailingBoxEnv(_BoxEnv):
+    """Fails at its third step (a rollout that breaks half-way)."""
+
+    def step(self, action):
+        if self.t == 2:
+            raise RuntimeError("simulation exploded")
+        return super().step(action)
+
+
+def test_a_failed_recording_leaves_an_existing_file_untouched(tmp_path):
+    path = tmp_path / "box.rrd"
+    record_rollouts(_box_policy(), _BoxEnv, 1, 0, path)
+    before = path.read_bytes()
+    with pytest.raises(RuntimeError, match="simulation exploded"):
+        record_rollouts(_box_policy(), _FailingBoxEnv, 1, 0, path)
+    assert path.read_bytes() == before
+    with pytest.raises(RuntimeError, match="simulation exploded"):
+        record_rollouts(_box_policy(), _FailingBoxEnv, 1, 0, tmp_path / "new.rrd")
+    assert [p.name for p in tmp_path.iterdir()] == ["box.rrd"]  # neither a partial file nor a temp file
+
+
+def test_periodic_recorder_never_replaces_an_earlier_runs_files_and_survives_a_failed_recording(tmp_path):
+    policy, _ = load_any(GOLDEN)
+    first = PeriodicRecorder(40, lambda: make_env("multigoal"), tmp_path, "mg", 0, final_step=40)
+    first(40, policy)
+    before = (tmp_path / "mg-step40.rrd").read_bytes()
+    second = PeriodicRecorder(40, lambda: make_env("multigoal"), tmp_path, "mg", 1, final_step=40)
+    second(40, policy)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mg-run2-step40.rrd", "mg-step40.rrd"]
+    assert (tmp_path / "mg-step40.rrd").read_bytes() == before
+    errors = []
+    broken = PeriodicRecorder(40, _FailingBoxEnv, tmp_path / "box", "box", 0, final_step=80,
+                              on_error=lambda t, e: errors.append((t, str(e))))
+    box = _box_policy().train()
+    broken(40, box)  # no exception: reported, and the policy is back in training mode
+    broken(80, box)
+    assert errors == [(40, "simulation exploded"), (80, "simulation exploded")] and box.training
+    assert not (tmp_path / "box").exists() or list((tmp_path / "box").iterdir()) == []
+
+
+def test_train_record_every_into_an_unwritable_folder_is_one_line_before_training(tmp_path):
+    with _cwd(tmp_path):
+        Path("recordings").write_text("a file where the folder should be")
+        res = runner.invoke(_app(), ["train", "--task", "point-reach-left", "--steps", "60", "--record-every", "30",
+                                     "--set", "learning_starts=30", "--set", "warmup_steps=30", "--out", "run",
+                                     "--quiet", *[f"--set={s}" for s in TINY_SQL]])
+    assert res.exit_code == 1, res.output
+    assert res.stderr.startswith("error: --record-every: cannot write recordings to recordings/")
+    assert len(res.stderr.strip().splitlines()) == 1 and res.stdout == ""
+    assert not (tmp_path / "run").exists()  # nothing trained, nothing saved
+
+
+def test_combined_arm_task_recording_has_the_scene_and_all_markers(tmp_path):
+    pytest.importorskip("robosuite")
+    from composable_sql.tasks import task_names
+
+    if "avoid-obstacle" not in task_names():
+        pytest.skip("the robosuite tasks are not registered in this checkout")
+    env = make_env("reach-left+avoid-obstacle")
+    torch.manual_seed(0)
+    policy = EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (16, 16), 0.1, 0.99)
+    path = tmp_path / "combined.rrd"
+    summary = record_rollouts(policy, lambda: env, 1, 0, path)
+    ents = _entities(path)
+    assert {"/world/markers/obstacle", "/world/markers/target", "/world/markers/workspace"} <= ents
+    assert {"/world/eef", "/world/target"} <= ents
+    assert sum(e.startswith("/world/bodies/") for e in ents) > 10  # the arm scene of the first constituent
+    hand = _series(path, "/world/eef", "Position3D")
+    assert hand.shape == (summary.steps, 3) and np.isfinite(hand).all()
+
+
+def test_combined_task_without_a_mujoco_scene_records_without_one(tmp_path):
+    env = make_env("point-reach-left+point-reach-up")
+    assert env.unwrapped.mujoco_model_data() is None and env.unwrapped.markers() == {}
+    torch.manual_seed(0)
+    policy = EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (8, 8), 0.1, 0.99)
+    path = tmp_path / "points.rrd"
+    record_rollouts(policy, lambda: env, 1, 0, path)
+    ents = _entities(path)
+    assert "/world/eef" in ents and not any(e.startswith(("/world/bodies", "/world/markers")) for e in ents)
+    with pytest.raises(CsqlError, match="--video needs a MuJoCo task"):
+        record_rollouts(policy, lambda: env, 1, 0, tmp_path / "v.rrd", video=True)

@@ -108,16 +108,40 @@ def test_observations_are_float32_inside_the_space_and_share_one_layout(envs):
     np.testing.assert_allclose(obs[1:, 9:12], obs[1:, 6:9] - obs[1:, 0:3], atol=1e-5)
     for name in FAMILY:  # every task: the same spaces, the same observations for the same seed and actions
         assert envs[name].observation_space == space and envs[name].action_space == envs["explore"].action_space
-    np.testing.assert_array_equal(run(envs["push-left"], 0, ACTIONS)[0], obs)
+    own = rt.ManipulationEnv("push-left")  # a scene of its own: the same observations from another simulation
+    try:
+        np.testing.assert_array_equal(run(own, 0, ACTIONS)[0], obs)
+    finally:
+        own.close()
+
+
+def terms_from_state(name: str, o: np.ndarray) -> dict[str, float]:
+    """The task's reward terms recomputed from the observation after the step (eef, eef velocity, cube)."""
+    kind, axis, target = rt.FAMILY[name]
+    eef, vel, cube = (np.asarray(o[i:i + 3], np.float64) for i in (0, 3, 6))
+    if kind == "reach":
+        return {"distance": -rt.REACH_SCALE * abs(eef[axis] - target)}
+    if kind == "push":
+        return {"eef_to_cube": -rt.PUSH_EEF_SCALE * np.linalg.norm(eef - cube),
+                "cube_to_region": -rt.PUSH_CUBE_SCALE * abs(cube[axis] - target)}
+    if kind == "avoid":
+        clearance = rt.column_clearance(eef)
+        return {"proximity": -rt.PROXIMITY_SCALE * max(0.0, rt.AVOID_MARGIN - clearance),
+                "contact": -rt.CONTACT_PENALTY * float(clearance < 0)}
+    low, high = rt.WORKSPACE
+    return {"speed": rt.SPEED_SCALE * np.linalg.norm(vel),
+            "outside": -rt.OUTSIDE_SCALE * np.linalg.norm(np.maximum(np.maximum(low - eef, 0), eef - high))}
 
 
 @pytest.mark.parametrize("name", FAMILY)
 def test_reward_terms_sum_to_the_reward_and_info_is_complete(envs, name):
-    _, rewards, infos = run(envs[name], 1, ACTIONS[:10])
+    obs, rewards, infos = run(envs[name], 1, ACTIONS[:10])
     spec = get_task(name)
-    for r, info in zip(rewards, infos, strict=True):
+    for o, r, info in zip(obs[1:], rewards, infos, strict=True):
         assert tuple(info["reward_terms"]) == spec.reward_terms
-        assert sum(info["reward_terms"].values()) == pytest.approx(r, abs=1e-12)
+        want = terms_from_state(name, o)  # independent of the env's own term functions (float32 state)
+        assert info["reward_terms"] == pytest.approx(want, rel=1e-5, abs=1e-4)
+        assert sum(want.values()) == pytest.approx(r, rel=1e-5, abs=1e-4)
         assert isinstance(info["collision"], bool) and isinstance(info["success"], bool)
         assert info["eef_pos"].shape == (3,)
         assert ("target" in info) == name.startswith(("reach", "push"))
