@@ -180,6 +180,9 @@ def train(
     _print_metrics(result.result.final, f"{algo} on {task} after {result.result.steps} steps")
     out_console.print(f"saved [bold]{escape(saved)}[/bold]", highlight=False, soft_wrap=True)
     out_console.print(f"evaluate: csql eval {shown} --task {task}", markup=False, highlight=False, soft_wrap=True)
+    if spec.action == "continuous":  # csql rollout records continuous policies (a Rerun .rrd)
+        out_console.print(f"watch:    csql rollout {shown} --task {task}", markup=False, highlight=False,
+                          soft_wrap=True)
     if task == "multigoal" or spec.action == "discrete":
         out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}", markup=False, highlight=False,
                           soft_wrap=True)

@@ -47,6 +47,7 @@ def arm_registry(tmp_path_factory):
                                      "--registry", str(reg), "--quiet", *TINY])
         assert res.exit_code == 0, res.output
         assert "csql eval" in res.stdout
+        assert f"watch:    csql rollout {reg / task / '1'} --task {task}" in res.stdout  # how to look at it
     return reg
 
 
