@@ -39,38 +39,47 @@ POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "composed (s
 composed (sum): weights (1, 1), the reference code's plain sum = the same policy as the mean at alpha / 2."""
 
 
-def evaluate(policy, episodes: int, seed: int) -> dict:
-    """Success / reached / collision rates and mean return on the combined task; eef paths for the plot."""
+def evaluate(policy, episodes: int, seed: int, greedy: int = 0) -> dict:
+    """Rates and mean return on the combined task, sampled (greedy=0) or best-of-N (``act(greedy=N)``).
+
+    success: the left region was entered at some step and the column was never touched (the
+    goal's "reach while avoiding"); ended_in_region: the combined task's own flag, in the region
+    at the horizon step and never touched (stricter: it also asks the arm to stay); reached: the
+    region was entered at all; collision: the column was touched at some step.
+    """
     import torch
 
     from composable_sql.tasks import make_env
 
     env = make_env(COMBINED)
     gen = torch.Generator().manual_seed(20_000 + seed)
-    succ, reached, coll, rets, paths = [], [], [], [], []
+    succ, ended, reached, coll, rets, paths = [], [], [], [], [], []
     for i in range(episodes):
         obs, info = env.reset(seed=50_000 + 1000 * seed + i)
-        s = r = c = False
+        e = r = c = False
         ret, path = 0.0, [np.asarray(info.get("eef_pos", obs[:3]), float)]
         while True:
-            obs, rew, term, trunc, info = env.step(policy.act(obs, gen))
+            obs, rew, term, trunc, info = env.step(policy.act(obs, gen, greedy=greedy))
             ret += float(rew)
-            s = s or bool(info["success"])
+            e = e or bool(info["success"])
             r = r or bool(info["parts"][REACH]["success"])
             c = c or bool(info["collision"])
             path.append(np.asarray(info["eef_pos"], float))
             if term or trunc:
                 break
-        succ.append(s)
+        succ.append(r and not c)
+        ended.append(e)
         reached.append(r)
         coll.append(c)
         rets.append(ret)
         paths.append(np.asarray(path))
-    return {"success_rate": float(np.mean(succ)), "reached_rate": float(np.mean(reached)),
-            "collision_rate": float(np.mean(coll)), "mean_return": float(np.mean(rets)), "paths": paths}
+    return {"success_rate": float(np.mean(succ)), "ended_in_region_rate": float(np.mean(ended)),
+            "reached_rate": float(np.mean(reached)), "collision_rate": float(np.mean(coll)),
+            "mean_return": float(np.mean(rets)), "paths": paths}
 
 
-def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None) -> dict:
+def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None,
+             greedy: int) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -105,12 +114,16 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     policies = dict(zip(POLICIES, (parts[0], parts[1], composed, summed, trained[COMBINED].policy), strict=True))
     evals, recordings = {}, {}
     for label, pol in policies.items():
-        evals[label] = evaluate(pol, episodes, seed)
-        if record and seed == 0:
-            recordings[label] = _record(pol, label)
-        e = evals[label]
-        print(f"  seed {seed} {label:22s}: success {e['success_rate']:.2f} reached {e['reached_rate']:.2f} "
-              f"collision {e['collision_rate']:.2f}", flush=True)
+        for mode, g in (("sampled", 0), ("greedy", greedy)):
+            if mode == "greedy" and (g <= 0 or label == "composed (sum)"):  # same Q_Sigma argmax as the mean
+                continue
+            key = label if mode == "sampled" else f"{label} [greedy]"
+            evals[key] = evaluate(pol, episodes, seed, g)
+            if record and seed == 0:
+                recordings[key] = _record(pol, key, g)
+            e = evals[key]
+            print(f"  seed {seed} {key:31s}: success {e['success_rate']:.2f} reached {e['reached_rate']:.2f} "
+                  f"collision {e['collision_rate']:.2f} ended in region {e['ended_in_region_rate']:.2f}", flush=True)
     return {
         "seed": seed,
         "steps": {REACH: n, AVOID: n_avoid, COMBINED: n + n_avoid},
@@ -124,25 +137,25 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     }
 
 
-def _record(policy, label: str) -> str:
+def _record(policy, label: str, greedy: int) -> str:
     from composable_sql.recording import record_rollouts
     from composable_sql.tasks import make_env
 
-    slug = label.replace("(", "").replace(")", "").replace(" ", "_").replace("-", "_")
+    slug = "".join(ch for ch in label if ch not in "()[]").replace(" ", "_").replace("-", "_")
     path = RESULTS / f"compose_arm_{slug}.rrd"
-    record_rollouts(policy, lambda: make_env(COMBINED), episodes=1, seed=0, path=path)
+    record_rollouts(policy, lambda: make_env(COMBINED), episodes=1, seed=0, path=path, greedy=greedy)
     return str(path.relative_to(RESULTS.parent.parent))
 
 
 def summarize(seeds: list[dict]) -> dict:
     out = {}
-    for label in POLICIES:
+    for label in seeds[0]["eval"]:
         rows = [s["eval"][label] for s in seeds]
         out[label] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         out[label]["per_seed_success"] = [r["success_rate"] for r in rows]
         out[label]["per_seed_collision"] = [r["collision_rate"] for r in rows]
-    comp = out["composed"]
-    out["goal_met"] = bool(comp["success_rate"] >= 0.9 and comp["collision_rate"] <= 0.05)
+    out["goal_met"] = {k: bool(out[k]["success_rate"] >= 0.9 and out[k]["collision_rate"] <= 0.05)
+                       for k in ("composed", "composed [greedy]") if k in out}
     return out
 
 
@@ -190,11 +203,14 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--greedy", type=int, default=64,
+                    help="also evaluate each policy acting best-of-N by its Q (N per sampler; 0: sampled only)")
     ap.add_argument("--no-record", dest="record", action="store_false")
     ap.add_argument("--name", default="compose_arm")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps) for s in range(args.seeds)]
+    jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps, args.greedy)
+            for s in range(args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         seeds = list(pool.map(run_seed, *zip(*jobs, strict=True)))
     plot(seeds, RESULTS / f"{args.name}.png")

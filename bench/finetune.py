@@ -12,6 +12,10 @@ Per family (robosuite arm, Meta-World Sawyer):
      env steps to 80% success, final success, area under the success curve (mean success over
      the evaluation points).
 Goal: the MaxEnt init reaches 80% success in at most half the env steps of scratch on every task.
+Family ``compose``: composition as initialization, the composed reach-left + avoid-obstacle policy
+(constituents trained with their defaults, zero env steps after composing) fine-tuned on
+``reach-left+avoid-obstacle`` against scratch on it, same budget (success: the combined task's
+own flag, in the left region at the last step without ever touching the column).
 
     python bench/finetune.py --seeds 3 --jobs 2
 Writes bench/results/finetune.json and finetune.png (one panel of curves per task).
@@ -20,10 +24,11 @@ Writes bench/results/finetune.json and finetune.png (one panel of curves per tas
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +37,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS, command, machine, write_json  # noqa: E402
 
+PRETRAINED = (("maxent", "sql"), ("ddpg", "ddpg"), ("scratch", None))
 FAMILIES = {
-    "robosuite": {"pretrain": "explore", "tasks": ("reach-right", "reach-forward")},
-    "metaworld": {"pretrain": "mw-explore", "tasks": ("mw/reach-v3", "mw-reach-left")},
+    "robosuite": {"pretrain": "explore", "tasks": ("reach-right", "reach-forward"), "inits": PRETRAINED},
+    "metaworld": {"pretrain": "mw-explore", "tasks": ("mw/reach-v3", "mw-reach-left"), "inits": PRETRAINED},
+    # composition as initialization: reach-left and avoid-obstacle trained with their defaults, composed
+    # (mean weights, sampler fitted 500 steps, zero env steps), then fine-tuned on the combined task
+    "compose": {"pretrain": ("reach-left", "avoid-obstacle"), "tasks": ("reach-left+avoid-obstacle",),
+                "inits": (("composed", "composed"), ("scratch", None))},
 }
-INITS = ("maxent", "ddpg", "scratch")
+INITS = ("maxent", "ddpg", "composed", "scratch")
 THRESHOLD = 0.8
 
 
@@ -52,6 +62,8 @@ def pretrain(job) -> dict:
 
     task = FAMILIES[family]["pretrain"]
     t0 = time.perf_counter()
+    if algo == "composed":
+        return pretrain_composed(family, task, steps, folder, t0)
     out = train_on_task(task, algo, steps=steps, seed=0, train_overrides={"eval_every": 0, "eval_episodes": 5})
     path = Path(folder) / f"{family}-{algo}"
     card = trained_card(get_task(task), make_env(task), out, algo, command())
@@ -60,6 +72,32 @@ def pretrain(job) -> dict:
     print(f"pretrained {algo} on {task} ({steps} steps) in {wall:.0f} s", flush=True)
     return {"family": family, "algo": algo, "task": task, "steps": steps, "wall_s": wall, "path": str(path),
             "final": {k: v for k, v in out.result.final.items() if isinstance(v, float | int)}}
+
+
+def pretrain_composed(family: str, tasks: tuple[str, ...], steps: int, folder: str, t0: float) -> dict:
+    """Train each constituent (seed 0; ``steps`` each, 0: its task default), compose as ``csql compose`` does, save."""
+    from composable_sql.algos import train_on_task
+    from composable_sql.cards import trained_card
+    from composable_sql.composition_entry import compose_entry, load_parent
+    from composable_sql.policy_io import save_policy
+    from composable_sql.tasks import get_task, make_env
+
+    parents = []
+    for task in tasks:
+        out = train_on_task(task, "sql", steps=steps or None, seed=0,
+                            train_overrides={"eval_every": 0, "eval_episodes": 5})
+        path = Path(folder) / f"{family}-{task}"
+        card = trained_card(get_task(task), make_env(task), out, "sql", command())
+        save_policy(path, out.policy, card, out.replay_states, overwrite=True, transitions=out.replay_transitions)
+        parents.append(load_parent(str(path), None))
+    res = compose_entry(parents, bounds=False, eval_episodes=0, command=command())
+    path = Path(folder) / f"{family}-composed"
+    save_policy(path, res.policy, res.card, res.states, overwrite=True)
+    wall = round(time.perf_counter() - t0, 1)
+    steps = sum(steps or get_task(t).default_steps for t in tasks)
+    print(f"trained {' and '.join(tasks)} ({steps} steps) and composed them in {wall:.0f} s", flush=True)
+    return {"family": family, "algo": "composed", "task": "+".join(tasks), "steps": steps, "wall_s": wall,
+            "path": str(path), "final": {}}
 
 
 def finetune_run(job) -> dict:
@@ -87,6 +125,18 @@ def finetune_run(job) -> dict:
     return row
 
 
+def read_partial(path: str) -> tuple[list[dict], list[dict]]:
+    """(pretrained rows, finished run rows) of a NAME.partial.jsonl (earlier rows lose to later ones)."""
+    pre, runs = {}, {}
+    for line in Path(path).read_text().splitlines():
+        row = json.loads(line) if line.strip() else None
+        if row and "pretrained" in row:
+            pre[(row["pretrained"]["family"], row["pretrained"]["algo"])] = row["pretrained"]
+        elif row:
+            runs[(row["task"], row["init"], row["seed"])] = row
+    return list(pre.values()), list(runs.values())
+
+
 def curve_stats(curve: list[dict]) -> dict:
     """First env step with success >= THRESHOLD (None if never), final success, AUC = mean success over points."""
     hit = next((r["step"] for r in curve if r["success_rate"] >= THRESHOLD), None)
@@ -110,11 +160,13 @@ def summarize(runs: list[dict], steps: dict[str, int]) -> dict:
                                "reached_threshold": sum(h is not None for h in hits),
                                "final_success_mean": float(np.mean([r["final_success"] for r in rs])),
                                "auc_mean": float(np.mean([r["auc"] for r in rs]))}
-        m, s = out[task].get("maxent"), out[task].get("scratch")
-        if m and s:
-            out[task]["maxent_at_most_half_of_scratch"] = bool(
-                m["reached_threshold"] == m["seeds"] and
-                m["steps_to_threshold_mean_censored"] <= 0.5 * s["steps_to_threshold_mean_censored"])
+        s = out[task].get("scratch")
+        for init in ("maxent", "composed"):
+            m = out[task].get(init)
+            if m and s:
+                out[task][f"{init}_at_most_half_of_scratch"] = bool(
+                    m["reached_threshold"] == m["seeds"] and
+                    m["steps_to_threshold_mean_censored"] <= 0.5 * s["steps_to_threshold_mean_censored"])
     return out
 
 
@@ -126,7 +178,7 @@ def plot(runs: list[dict], path: Path) -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in runs))
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
-    colors = {"maxent": "tab:blue", "ddpg": "tab:red", "scratch": "tab:gray"}
+    colors = {"maxent": "tab:blue", "ddpg": "tab:red", "composed": "tab:green", "scratch": "tab:gray"}
     for ax, task in zip(axes[0], tasks, strict=True):
         for r in (r for r in runs if r["task"] == task):
             ax.plot([c["step"] for c in r["curve"]], [c["success_rate"] for c in r["curve"]], color=colors[r["init"]],
@@ -148,13 +200,16 @@ def main() -> None:
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--pretrain-steps", default="robosuite=10000,metaworld=20000")
-    ap.add_argument("--steps", default="robosuite=6000,metaworld=15000", help="fine-tuning budget per family")
-    ap.add_argument("--eval-every", default="robosuite=1000,metaworld=2500")
+    ap.add_argument("--steps", default="robosuite=6000,metaworld=15000,compose=5000",
+                    help="fine-tuning budget per family")
+    ap.add_argument("--eval-every", default="robosuite=1000,metaworld=2500,compose=1000")
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="folder for the pretrained policies (default: a temp folder)")
     ap.add_argument("--name", default="finetune")
+    ap.add_argument("--resume", default=None, metavar="PARTIAL.jsonl",
+                    help="reuse the pretrained policies and the finished runs listed in a .partial.jsonl")
     args = ap.parse_args()
 
     def per_family(text: str) -> dict[str, int]:
@@ -163,20 +218,33 @@ def main() -> None:
     pre, steps, every = per_family(args.pretrain_steps), per_family(args.steps), per_family(args.eval_every)
     families = args.families.split(",")
     folder = args.out or tempfile.mkdtemp(prefix="csql-finetune-")
+    done_pre, done_runs = read_partial(args.resume) if args.resume else ([], [])
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        pre_jobs = [(f, a, pre[f], args.threads, folder) for f in families for a in ("sql", "ddpg")]
-        pretrained = list(pool.map(pretrain, pre_jobs))
+        have = {(p["family"], p["algo"]) for p in done_pre if Path(p["path"]).is_dir()}
+        pre_jobs = [(f, a, pre.get(f, 0), args.threads, folder) for f in families
+                    for _, a in FAMILIES[f]["inits"] if a is not None and (f, a) not in have]
+        pretrained = [p for p in done_pre if (p["family"], p["algo"]) in have] + list(pool.map(pretrain, pre_jobs))
         paths = {(p["family"], p["algo"]): p["path"] for p in pretrained}
-        jobs = []
-        for f in families:
-            for task in FAMILIES[f]["tasks"]:
-                for seed in range(args.seeds):
-                    for init, algo in (("maxent", "sql"), ("ddpg", "ddpg"), ("scratch", None)):
+        jobs = []  # seed-major: a run stopped early still has every task at its first seeds
+        for seed in range(args.seeds):
+            for f in families:
+                for task in FAMILIES[f]["tasks"]:
+                    for init, algo in FAMILIES[f]["inits"]:
                         jobs.append((task, init, seed, steps[f], every[f], args.eval_episodes, args.threads,
                                      paths.get((f, algo))))
-        jobs.sort(key=lambda j: -j[3])
-        runs = list(pool.map(finetune_run, jobs))
+        finished = {(r["task"], r["init"], r["seed"]) for r in done_runs}
+        runs = [r for r in done_runs if any((j[0], j[1], j[2]) == (r["task"], r["init"], r["seed"]) for j in jobs)]
+        todo = [j for j in jobs if (j[0], j[1], j[2]) not in finished]
+        partial = RESULTS / f"{args.name}.partial.jsonl"  # one line per finished run, written as runs finish
+        partial.write_text("".join(json.dumps(row, default=float) + "\n"
+                                   for row in [{"pretrained": p} for p in pretrained] + runs))
+        for fut in as_completed([pool.submit(finetune_run, j) for j in todo]):
+            runs.append(fut.result())
+            with partial.open("a") as f:
+                f.write(json.dumps(runs[-1], default=float) + "\n")
+    order = {(j[0], j[1], j[2]): i for i, j in enumerate(jobs)}
+    runs.sort(key=lambda r: order[(r["task"], r["init"], r["seed"])])
     task_steps = {t: steps[f] for f in families for t in FAMILIES[f]["tasks"]}
     payload = {"benchmark": "finetune", "command": command(), "machine": machine(), "config": vars(args),
                "wall_s": round(time.perf_counter() - t0, 1), "pretrained": pretrained,

@@ -120,6 +120,9 @@ def _summary(card: dict, entry) -> None:
     out_console.print(f"saved [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})", highlight=False)
     if m:
         out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}", markup=False, highlight=False)
+        if card.get("action") == "continuous":
+            out_console.print(f"greedy (best of 64 per sampler by Q_Sigma): csql eval {entry.ref} --task {m['task']} "
+                              "--greedy 64", markup=False, highlight=False)
 
 
 def register(app: typer.Typer) -> None:

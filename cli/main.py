@@ -236,6 +236,15 @@ def _print_metrics(metrics: dict, title: str) -> None:
 
 
 # --------------------------------------------------------------------------- eval
+def _check_greedy(policy, greedy: int) -> None:
+    """--greedy N needs a continuous energy policy (one with a Q over actions and a sampler)."""
+    from composable_sql.policy import EnergyPolicy
+
+    if greedy and not isinstance(policy, EnergyPolicy):
+        raise CsqlError(f"--greedy is for continuous policies; this is a {type(policy).__name__} "
+                        "(use --deterministic for argmax of a discrete Q)")
+
+
 @app.command("eval")
 @cli_errors
 def eval_cmd(
@@ -245,6 +254,8 @@ def eval_cmd(
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 100,
     seed: Annotated[int, typer.Option(help="Evaluation seed.")] = 0,
     deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
+    greedy: Annotated[int, typer.Option(
+        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
 ):
@@ -256,11 +267,14 @@ def eval_cmd(
     task = _task_name(task, maze)
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
+    if greedy < 0:
+        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
     spec = get_task(task)
     policy, card = _load(path, device)
     env = make_env(task)
     check_spaces(card, env)
-    metrics = summarize(rollout(policy, env, episodes, seed, deterministic), spec.metrics)
+    _check_greedy(policy, greedy)
+    metrics = summarize(rollout(policy, env, episodes, seed, deterministic, greedy=greedy), spec.metrics)
     metrics = {"task": task, "policy": str(path), **metrics}
     if as_json:
         typer.echo(json.dumps(metrics))

@@ -38,6 +38,8 @@ def rollout(
     video: Annotated[bool, typer.Option(help="Add camera frames (MuJoCo tasks, MUJOCO_GL=egl; slow).")] = False,
     video_every: Annotated[int, typer.Option(help="With --video: one frame every K steps.")] = 1,
     deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
+    greedy: Annotated[int, typer.Option(
+        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample.")] = 0,
     divergence_every: Annotated[int, typer.Option(
         help="Composed policies: per-state divergence every K steps (0: at most 50 states per episode).")] = 0,
     value_samples: Annotated[int, typer.Option(help="Uniform actions per state for the recorded V(s).")] = 64,
@@ -46,7 +48,7 @@ def rollout(
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
-    from composable_sql.cli.main import _load, _threads
+    from composable_sql.cli.main import _check_greedy, _load, _threads
     from composable_sql.recording import check_recordable, default_recording_path, record_rollouts
     from composable_sql.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
@@ -62,6 +64,8 @@ def rollout(
         raise CsqlError(f"--divergence-every must be >= 0 (got {divergence_every})")
     if video_every < 1:
         raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
+    if greedy < 0:
+        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
     if value_samples < 1:
         raise CsqlError(f"--value-samples must be >= 1 (got {value_samples})")
     if rrd is not None and rrd.suffix != ".rrd":
@@ -71,6 +75,7 @@ def rollout(
     get_task(task)
     policy, card = _load(Path(name), device)
     check_recordable(policy)
+    _check_greedy(policy, greedy)
     env = make_env(task)  # one env for the check and the rollouts (a Meta-World env takes ~2 s to build)
     check_spaces(card, env)
     label = f"{card['name']}@{card['version']}" if card.get("name") and card.get("version") else name
@@ -78,7 +83,8 @@ def rollout(
     if path.exists() and not overwrite:
         raise CsqlError(f"{path} already exists; choose another --rrd or pass --overwrite")
     summary = record_rollouts(
-        policy, lambda: env, episodes, seed, path, deterministic=deterministic, video=video, video_every=video_every,
+        policy, lambda: env, episodes, seed, path, deterministic=deterministic, greedy=greedy, video=video,
+        video_every=video_every,
         divergence_every=divergence_every or None, part_names=part_names(card), value_samples=value_samples,
     )
     table = Table("episode", "seed", "return", "length", "success", title=escape(f"{name} on {task}"))

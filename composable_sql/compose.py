@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from composable_sql.discrete_policy import DiscreteEnergyPolicy, TabularPolicy
 from composable_sql.errors import CsqlError
-from composable_sql.networks import QNetwork
+from composable_sql.networks import QNetwork, Sampler
 from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy
 from composable_sql.policy_io import register_policy_class
@@ -128,7 +128,11 @@ class ComposedPolicy(EnergyPolicy):
     """pi_Sigma ∝ exp(Q_Sigma / alpha): frozen constituent Qs (``q`` is a :class:`WeightedQSum`) + a sampler.
 
     Same interface as :class:`EnergyPolicy` (act, sample, q_value, soft_value, spec, device);
-    ``q_parts`` gives the constituents' Q_i, for the bounds.
+    ``q_parts`` gives the constituents' Q_i, for the bounds. ``proposals`` are frozen copies of
+    the constituents' own samplers (hidden sizes ``proposal_hidden``): greedy acting
+    (``act(..., greedy=N)``) ranks N particles of the composed sampler and N of each proposal by
+    Q_Sigma, i.e. it picks, among actions some constituent (or the composed sampler) would take,
+    the one the sum of Q-functions values most (zero env steps; no fitting needed for them).
     """
 
     def __init__(
@@ -141,11 +145,22 @@ class ComposedPolicy(EnergyPolicy):
         gamma: float,
         sampler_hidden: Sequence[int],
         noise_scale: float = 1.0,
+        proposal_hidden: Sequence[Sequence[int]] = (),
     ):
         super().__init__(obs_dim, act_dim, tuple(q_hidden[0]), alpha, gamma, noise_scale, tuple(sampler_hidden))
         self.q_hidden = [list(h) for h in q_hidden]
         self.weights = [float(w) for w in weights]
         self.q = WeightedQSum([QNetwork(obs_dim, act_dim, h) for h in self.q_hidden], self.weights)
+        self.proposal_hidden = [list(h) for h in proposal_hidden]
+        self.proposals = nn.ModuleList(Sampler(obs_dim, act_dim, h) for h in self.proposal_hidden)
+        self.proposals.requires_grad_(False)
+
+    def candidates(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """n particles of the composed sampler and n of each constituent's sampler: [B, S] -> [B, n (1 + P), A]."""
+        own = self.sample(obs, n, generator)
+        xi = [torch.randn(obs.shape[0], n, self.act_dim, generator=generator, device=self.device)
+              for _ in self.proposals]
+        return torch.cat([own, *(s(obs, x) for s, x in zip(self.proposals, xi, strict=True))], dim=1)
 
     @property
     def n_parts(self) -> int:
@@ -165,6 +180,7 @@ class ComposedPolicy(EnergyPolicy):
             "gamma": self.gamma,
             "sampler_hidden": list(self.sampler_hidden),
             "noise_scale": self.noise_scale,
+            "proposal_hidden": self.proposal_hidden,
         }
 
 
@@ -192,6 +208,7 @@ def compose_continuous(
     """
     w = resolve_weights(len(policies), weights)
     leaves = [(q, wi * wq) for p, wi in zip(policies, w, strict=True) for q, wq in _continuous_parts(p)]
+    proposals = [s for p in policies for s in _proposal_samplers(p)]
     first = policies[0]
     if warm_start is not None:
         sampler_hidden = policies[warm_start].sampler_hidden
@@ -204,16 +221,26 @@ def compose_continuous(
         first.alpha,
         first.gamma,
         tuple(sampler_hidden or first.sampler_hidden),
+        proposal_hidden=[_hidden_of(sm) for sm in proposals],
     ).to(first.device)
     for target, (q, _) in zip(composed.q.parts_q, leaves, strict=True):
         target.load_state_dict(q.state_dict())
+    for target, sm in zip(composed.proposals, proposals, strict=True):
+        target.load_state_dict(sm.state_dict())
     if warm_start is not None:
         composed.sampler.load_state_dict(policies[warm_start].sampler.state_dict())
     return composed
 
 
-def _hidden_of(q: QNetwork) -> list[int]:
-    """Hidden layer sizes of a QNetwork (its PairMLP: state_in, body Linear layers)."""
+def _proposal_samplers(policy: nn.Module) -> list[nn.Module]:
+    """A constituent's samplers for greedy proposals: its own, or a composed one's proposals (flattened)."""
+    if isinstance(policy, ComposedPolicy):
+        return list(policy.proposals) or [policy.sampler]
+    return [policy.sampler]
+
+
+def _hidden_of(q: QNetwork | Sampler) -> list[int]:
+    """Hidden layer sizes of a QNetwork or Sampler (their PairMLP: state_in, body Linear layers)."""
     sizes = [q.net.state_in.out_features]
     sizes += [m.out_features for m in q.net.body if isinstance(m, nn.Linear)]
     return sizes

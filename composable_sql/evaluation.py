@@ -21,6 +21,13 @@ class Rollouts:
     """Observations of each episode, [T+1, S] (kept when ``keep_paths``)."""
 
 
+def act(policy, obs, generator, deterministic: bool = False, greedy: int = 0):
+    """policy.act with ``greedy`` passed only when asked for (discrete policies have no greedy=N)."""
+    if greedy:
+        return policy.act(obs, generator, deterministic, greedy=greedy)
+    return policy.act(obs, generator, deterministic)
+
+
 def rollout(
     policy,
     env: gym.Env,
@@ -28,13 +35,15 @@ def rollout(
     seed: int,
     deterministic: bool = False,
     keep_paths: bool = False,
+    greedy: int = 0,
 ) -> Rollouts:
     """``episodes`` episodes; episode i resets with a seed derived from (seed, i).
 
     An episode is a success if ``info['success']`` (or ``is_success``) was true at any step.
 
     The policy's noise comes from its own generator seeded by ``seed``, so an
-    evaluation does not disturb (and is not disturbed by) a training run.
+    evaluation does not disturb (and is not disturbed by) a training run. ``greedy=N > 0``
+    acts best-of-N by Q (continuous energy policies, ``EnergyPolicy.act``).
     """
     gen = torch.Generator(device=policy.device).manual_seed(seed)
     out = Rollouts()
@@ -42,7 +51,7 @@ def rollout(
         obs, info = env.reset(seed=episode_seed(seed, EVAL_EPISODES, i))
         path, ret, length, success = [obs], 0.0, 0, False
         while True:
-            action = policy.act(obs, gen, deterministic)
+            action = act(policy, obs, gen, deterministic, greedy)
             obs, reward, terminated, truncated, info = env.step(action)
             ret += float(reward)
             length += 1

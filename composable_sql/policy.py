@@ -90,16 +90,28 @@ class EnergyPolicy(nn.Module):
         """n sampler particles per state: obs [B, S] -> [B, n, A]."""
         return self.sampler(obs, self.noise((obs.shape[0], n), generator))
 
+    def candidates(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Proposal actions for greedy acting: n sampler particles per state, [B, S] -> [B, n, A]."""
+        return self.sample(obs, n, generator)
+
     @torch.no_grad()
     def act(
-        self, obs: np.ndarray, generator: torch.Generator | None = None, deterministic: bool = False
+        self, obs: np.ndarray, generator: torch.Generator | None = None, deterministic: bool = False,
+        greedy: int = 0,
     ) -> np.ndarray:
         """One action per observation (numpy in, numpy out; [S] -> [A] or [B, S] -> [B, A]).
 
         deterministic=True acts with xi = 0 (the sampler's "mode"-like output).
+        greedy=N > 0: a = argmax_{a_j} Q(s, a_j) over the N-per-source ``candidates`` (best of N:
+        the energy's choice among actions the sampler(s) propose; alpha -> 0 within their support).
         """
         single = obs.ndim == 1
         o = torch.as_tensor(np.atleast_2d(obs), dtype=torch.float32, device=self.device)
+        if greedy > 0:
+            cand = self.candidates(o, int(greedy), generator)  # [B, K, A]
+            best = self.q_value(o, cand).argmax(dim=1)  # [B]
+            a = cand[torch.arange(o.shape[0], device=self.device), best].cpu().numpy()
+            return a[0] if single else a
         if deterministic:
             xi = torch.zeros(o.shape[0], self.act_dim, device=self.device)
         else:

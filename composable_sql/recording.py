@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from composable_sql.errors import CsqlError
+from composable_sql.evaluation import act
 from composable_sql.seeding import EVAL_EPISODES, episode_seed
 
 VALUE_SAMPLES = 64
@@ -220,6 +221,7 @@ def record_rollouts(
     part_names: list[str] | None = None,
     value_samples: int = VALUE_SAMPLES,
     application_id: str = "csql",
+    greedy: int = 0,
 ) -> RecordingSummary:
     """Roll ``policy`` out for ``episodes`` episodes and write them to the ``.rrd`` at ``path``.
 
@@ -229,6 +231,7 @@ def record_rollouts(
     ``part_names`` labels a ComposedPolicy's constituents (default q0, q1, ...); their per-state
     divergence terms cost 1024 Q evaluations per constituent and state, so they are computed every
     ``divergence_every`` steps (None: every ceil(T / DIVERGENCE_POINTS) steps of a T-step episode).
+    ``greedy=N`` acts best-of-N by Q (``EnergyPolicy.act``), as ``evaluation.rollout`` does.
     """
     import rerun as rr
 
@@ -285,7 +288,7 @@ def record_rollouts(
                 model_data = base.mujoco_model_data()
             succeeded, colliding, collisions = False, False, 0
             while True:
-                action = policy.act(obs, act_gen, deterministic)
+                action = act(policy, obs, act_gen, deterministic, greedy)
                 next_obs, reward, terminated, truncated, info = env.step(action)
                 r1 = time.perf_counter()
                 rollout_s += r1 - r0

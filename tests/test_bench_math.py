@@ -1,0 +1,56 @@
+"""The plain math inside the benchmarks (no training): what their JSON numbers mean."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.explore_paths import direction_concentration
+from bench.finetune import curve_stats, read_partial, summarize
+
+
+def test_concentration_is_one_for_a_single_direction_and_near_zero_for_opposite_pairs():
+    starts = np.zeros((4, 3))
+    same = np.array([[1.0, 0, 0], [2.0, 0, 0], [0.5, 0, 0], [3.0, 0, 0]])  # lengths differ, direction does not
+    assert direction_concentration(starts, same) == pytest.approx(1.0)
+    spread = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 2.0, 0], [0, -2.0, 0]])
+    assert direction_concentration(starts, spread) == pytest.approx(0.0, abs=1e-12)
+    two = np.array([[1.0, 0, 0], [0, 1.0, 0]])  # 90 degrees apart: ||(1/2, 1/2)|| = 1/sqrt(2)
+    assert direction_concentration(np.zeros((2, 3)), two) == pytest.approx(2**-0.5)
+
+
+def test_curve_stats_first_hit_final_and_auc():
+    curve = [{"step": s, "success_rate": r} for s, r in ((1000, 0.1), (2000, 0.8), (3000, 0.6))]
+    out = curve_stats(curve)
+    assert out["steps_to_threshold"] == 2000
+    assert out["final_success"] == 0.6
+    assert out["auc"] == pytest.approx(0.5)
+    assert curve_stats([{"step": 1000, "success_rate": 0.79}])["steps_to_threshold"] is None
+
+
+def test_summarize_censors_misses_at_the_budget_and_checks_the_half_rule():
+    def run(init, seed, hit):
+        return {"task": "t", "init": init, "seed": seed, "steps_to_threshold": hit, "final_success": 1.0, "auc": 0.5}
+
+    runs = [run("maxent", 0, 1000), run("maxent", 1, 2000), run("scratch", 0, None), run("scratch", 1, 4000)]
+    s = summarize(runs, {"t": 6000})["t"]
+    assert s["scratch"]["steps_to_threshold_mean_censored"] == 5000  # (6000 + 4000) / 2
+    assert s["maxent"]["steps_to_threshold_mean_censored"] == 1500
+    assert s["maxent_at_most_half_of_scratch"] is True
+    runs[1] = run("maxent", 1, None)  # one MaxEnt seed that never got there fails the rule
+    assert summarize(runs, {"t": 6000})["t"]["maxent_at_most_half_of_scratch"] is False
+
+
+def test_read_partial_keeps_the_last_row_per_run_and_per_pretrained_policy(tmp_path):
+    import json
+
+    rows = [{"pretrained": {"family": "f", "algo": "sql", "path": "a"}},
+            {"task": "t", "init": "maxent", "seed": 0, "auc": 0.1},
+            {"task": "t", "init": "maxent", "seed": 0, "auc": 0.7},
+            {"task": "t", "init": "scratch", "seed": 0, "auc": 0.2},
+            {"pretrained": {"family": "f", "algo": "sql", "path": "b"}}]
+    path = tmp_path / "x.partial.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n\n")
+    pre, runs = read_partial(str(path))
+    assert [p["path"] for p in pre] == ["b"]
+    assert sorted((r["init"], r["auc"]) for r in runs) == [("maxent", 0.7), ("scratch", 0.2)]
