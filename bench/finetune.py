@@ -125,6 +125,31 @@ def finetune_run(job) -> dict:
     return row
 
 
+def merge(names: list[str], name: str) -> None:
+    """One finetune.json (+ PNG) from several runs: NAME (a finished NAME.json) or NAME.partial (its jsonl).
+
+    A stopped run's budget per task is taken as the last evaluation step of its curves.
+    """
+    parts, pretrained, runs = [], [], []
+    for n in names:
+        if n.endswith(".partial"):
+            pre, rows = read_partial(str(RESULTS / f"{n}.jsonl"))
+            parts.append({"name": n, "command": "(stopped run; finished runs only)", "partial": True})
+        else:
+            d = json.loads((RESULTS / f"{n}.json").read_text())
+            pre, rows = d["pretrained"], d["runs"]
+            parts.append({"name": n, "command": d["command"], "machine": d["machine"], "wall_s": d["wall_s"],
+                          "config": d["config"]})
+        pretrained += pre
+        runs += rows
+    budget = {r["task"]: max(c["step"] for c in r["curve"]) for r in runs}
+    payload = {"benchmark": "finetune", "command": command(), "machine": machine(), "merged_from": parts,
+               "pretrained": pretrained, "summary": summarize(runs, budget), "runs": runs}
+    path = write_json(name, payload)
+    plot(runs, RESULTS / f"{name}.png")
+    print(f"wrote {path} and {RESULTS / (name + '.png')}")
+
+
 def read_partial(path: str) -> tuple[list[dict], list[dict]]:
     """(pretrained rows, finished run rows) of a NAME.partial.jsonl (earlier rows lose to later ones)."""
     pre, runs = {}, {}
@@ -210,7 +235,12 @@ def main() -> None:
     ap.add_argument("--name", default="finetune")
     ap.add_argument("--resume", default=None, metavar="PARTIAL.jsonl",
                     help="reuse the pretrained policies and the finished runs listed in a .partial.jsonl")
+    ap.add_argument("--merge", default=None, metavar="A,B.partial",
+                    help="only merge earlier results (NAME.json or NAME.partial.jsonl in bench/results) into --name")
     args = ap.parse_args()
+    if args.merge:
+        merge(args.merge.split(","), args.name)
+        return
 
     def per_family(text: str) -> dict[str, int]:
         return {k: int(v) for k, v in (kv.split("=") for kv in text.split(","))}
