@@ -471,15 +471,20 @@ def test_video_without_gl_is_a_one_line_error(tmp_path, monkeypatch):
     assert not (tmp_path / "v.rrd").exists()
 
 
-def test_robosuite_task_recording_has_markers_and_collision_counts(tmp_path):
+def _arm_env_and_policy(task: str):
+    """An arm task's env and a small untrained seeded policy for it (skips without robosuite)."""
     pytest.importorskip("robosuite")
     from composable_sql.tasks import task_names
 
     if "avoid-obstacle" not in task_names():
         pytest.skip("the robosuite tasks are not registered in this checkout")
-    env = make_env("avoid-obstacle")
+    env = make_env(task)
     torch.manual_seed(0)
-    policy = EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (16, 16), 0.1, 0.99)
+    return env, EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (16, 16), 0.1, 0.99)
+
+
+def test_robosuite_task_recording_has_markers_and_collision_counts(tmp_path):
+    env, policy = _arm_env_and_policy("avoid-obstacle")
     path = tmp_path / "rs.rrd"
     summary = record_rollouts(policy, lambda: env, 1, 0, path)
     (ep,) = summary.episodes
@@ -580,14 +585,7 @@ def test_train_record_every_into_an_unwritable_folder_is_one_line_before_trainin
 
 
 def test_combined_arm_task_recording_has_the_scene_and_all_markers(tmp_path):
-    pytest.importorskip("robosuite")
-    from composable_sql.tasks import task_names
-
-    if "avoid-obstacle" not in task_names():
-        pytest.skip("the robosuite tasks are not registered in this checkout")
-    env = make_env("reach-left+avoid-obstacle")
-    torch.manual_seed(0)
-    policy = EnergyPolicy(env.observation_space.shape[0], env.action_space.shape[0], (16, 16), 0.1, 0.99)
+    env, policy = _arm_env_and_policy("reach-left+avoid-obstacle")
     path = tmp_path / "combined.rrd"
     summary = record_rollouts(policy, lambda: env, 1, 0, path)
     ents = _entities(path)
