@@ -6,15 +6,16 @@ Per seed:
   2. compose them (mean of the two Q-functions, ``csql compose``'s library path) and fit the
      composed sampler on the union of their stored replay states: zero env steps after composing;
   3. train from scratch on ``reach-left+avoid-obstacle`` with the same total budget, 2N;
-  4. evaluate each of the four policies for ``--episodes`` episodes on the combined task
-     (sampled actions): success (reached the left region with no collision so far, the combined
-     task's flag), reached (the region was entered at all), collision (the column was touched);
+  4. evaluate each policy for ``--episodes`` episodes on the combined task, sampled and greedy
+     (``--greedy N``: best of N per sampler by Q): success (entered the left region, never touched
+     the column), ended in region (the combined task's own flag: in the region at the last step,
+     never touched), reached (the region was entered at all), collision (the column was touched);
   5. the bound report of the composition (``bounds_continuous.bound_report``, reward units)
      and, for seed 0, a Rerun recording of one episode of each policy (``--record``).
 The paper saw: avoid-only never finished, task-only collided every time, the composition avoided
 and succeeded in all trials. Goal: composition >= 90% success with <= 5% of episodes colliding.
 
-    python bench/compose_arm.py --seeds 3 --jobs 2
+    python bench/compose_arm.py --seeds 3 --jobs 2 --greedy 64
 Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
 """
 

@@ -264,7 +264,8 @@ def main() -> None:
                         jobs.append((task, init, seed, steps[f], every[f], args.eval_episodes, args.threads,
                                      paths.get((f, algo))))
         finished = {(r["task"], r["init"], r["seed"]) for r in done_runs}
-        runs = [r for r in done_runs if any((j[0], j[1], j[2]) == (r["task"], r["init"], r["seed"]) for j in jobs)]
+        wanted = {(j[0], j[1], j[2]) for j in jobs}
+        runs = [r for r in done_runs if (r["task"], r["init"], r["seed"]) in wanted]
         todo = [j for j in jobs if (j[0], j[1], j[2]) not in finished]
         partial = RESULTS / f"{args.name}.partial.jsonl"  # one line per finished run, written as runs finish
         partial.write_text("".join(json.dumps(row, default=float) + "\n"

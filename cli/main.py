@@ -236,6 +236,14 @@ def _print_metrics(metrics: dict, title: str) -> None:
 
 
 # --------------------------------------------------------------------------- eval
+def _check_greedy_flag(greedy: int, deterministic: bool) -> None:
+    """--greedy N: N >= 0, and not together with --deterministic (each picks the action its own way)."""
+    if greedy < 0:
+        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
+    if greedy and deterministic:
+        raise CsqlError("choose one of --greedy and --deterministic")
+
+
 def _check_greedy(policy, greedy: int) -> None:
     """--greedy N needs a continuous energy policy (one with a Q over actions and a sampler)."""
     from composable_sql.policy import EnergyPolicy
@@ -267,8 +275,7 @@ def eval_cmd(
     task = _task_name(task, maze)
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
-    if greedy < 0:
-        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
+    _check_greedy_flag(greedy, deterministic)
     spec = get_task(task)
     policy, card = _load(path, device)
     env = make_env(task)

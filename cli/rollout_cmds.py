@@ -48,7 +48,7 @@ def rollout(
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
-    from composable_sql.cli.main import _check_greedy, _load, _threads
+    from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads
     from composable_sql.recording import check_recordable, default_recording_path, record_rollouts
     from composable_sql.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
@@ -64,8 +64,7 @@ def rollout(
         raise CsqlError(f"--divergence-every must be >= 0 (got {divergence_every})")
     if video_every < 1:
         raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
-    if greedy < 0:
-        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
+    _check_greedy_flag(greedy, deterministic)
     if value_samples < 1:
         raise CsqlError(f"--value-samples must be >= 1 (got {value_samples})")
     if rrd is not None and rrd.suffix != ".rrd":

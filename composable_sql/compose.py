@@ -156,7 +156,10 @@ class ComposedPolicy(EnergyPolicy):
         self.proposals.requires_grad_(False)
 
     def candidates(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
-        """n particles of the composed sampler and n of each constituent's sampler: [B, S] -> [B, n (1 + P), A]."""
+        """n particles of the composed sampler and n of each constituent's sampler: [B, S] -> [B, n (1 + P), A].
+
+        The proposals draw xi ~ N(0, I) (a parent's noise bank or noise scale is not kept with its sampler).
+        """
         own = self.sample(obs, n, generator)
         xi = [torch.randn(obs.shape[0], n, self.act_dim, generator=generator, device=self.device)
               for _ in self.proposals]
