@@ -35,9 +35,31 @@ from bench.common import RESULTS, command, machine, write_json  # noqa: E402
 
 REACH, AVOID = "reach-left", "avoid-obstacle"
 COMBINED = f"{REACH}+{AVOID}"
-POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "composed (sum)", "scratch on combined")
+POLICIES = ("reach-left alone", "avoid-obstacle alone", "composed", "composed (sum)", "composed + correction",
+            "scratch on combined")
 """composed: Q_Sigma = (Q_reach + Q_avoid) / 2, the mean (DESIGN §2, the combined task's reward is the mean);
-composed (sum): weights (1, 1), the reference code's plain sum = the same policy as the mean at alpha / 2."""
+composed (sum): weights (1, 1), the reference code's plain sum = the same policy as the mean at alpha / 2;
+composed + correction: energy Q_Sigma - C with the divergence correction C fitted on the constituents'
+stored transitions (``composable_sql.correction``), sampler refitted to it; still zero env steps."""
+GRID = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)], np.float32)
+"""The 27 corner/centre actions on which each constituent's action preference is measured."""
+
+
+def q_action_range(q_parts, states: np.ndarray, chunk: int = 256) -> list[float]:
+    """Mean over states of max_a Q_i(s, a) - min_a Q_i(s, a) over the 27 ``GRID`` actions, per constituent.
+
+    How strongly each Q-function prefers one action over another (reward units): in an additive
+    composition the constituent with the larger range dominates the argmax.
+    q_parts: obs [B, S], act [B, K, A] -> [n, B, K]; states [N, S].
+    """
+    import torch
+
+    out = []
+    with torch.no_grad():
+        for o in torch.as_tensor(np.asarray(states, np.float32)).split(chunk):
+            q = q_parts(o, torch.as_tensor(GRID).expand(o.shape[0], -1, -1))  # [n, B, 27]
+            out.append((q.max(-1).values - q.min(-1).values).sum(-1))  # [n] summed over the chunk
+    return [float(x) / len(states) for x in torch.stack(out).sum(0)]
 
 
 def evaluate(policy, episodes: int, seed: int, greedy: int = 0) -> dict:
@@ -86,7 +108,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     torch.set_num_threads(threads)
     from composable_sql.algos import train_on_task
     from composable_sql.bounds_continuous import bound_report
-    from composable_sql.compose import compose, fit_composed_sampler
+    from composable_sql.compose import add_correction, clone_policy, compose, fit_composed_sampler
     from composable_sql.tasks import get_task, make_env
 
     n = steps or get_task(REACH).default_steps
@@ -112,7 +134,16 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     t0 = time.perf_counter()
     bounds = bound_report(composed, trans, states, s0, seed=seed)
     bounds_wall = time.perf_counter() - t0
-    policies = dict(zip(POLICIES, (parts[0], parts[1], composed, summed, trained[COMBINED].policy), strict=True))
+    t0 = time.perf_counter()
+    corrected = clone_policy(composed)
+    correction = add_correction(corrected, trans, seed=seed)
+    fit_composed_sampler(corrected, states, fit_steps, seed=seed)
+    correction["wall_s"] = round(time.perf_counter() - t0, 1)
+    q_range = dict(zip((REACH, AVOID), q_action_range(composed.q_parts, states[::4]), strict=True))
+    print(f"  seed {seed}: Q action range {q_range}, correction target mean {correction['final_target_mean']:.2f}",
+          flush=True)
+    policies = dict(zip(POLICIES, (parts[0], parts[1], composed, summed, corrected, trained[COMBINED].policy),
+                        strict=True))
     evals, recordings = {}, {}
     for label, pol in policies.items():
         for mode, g in (("sampled", 0), ("greedy", greedy)):
@@ -132,6 +163,8 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "last": fit.curve[-1] if fit.curve else None},
         "bounds": bounds,
         "bounds_wall_s": round(bounds_wall, 1),
+        "correction": correction,
+        "q_action_range": q_range,
         "eval": {k: {a: b for a, b in v.items() if a != "paths"} for k, v in evals.items()},
         "recordings": recordings,
         "_paths": {k: v["paths"][:10] for k, v in evals.items()},
@@ -156,7 +189,8 @@ def summarize(seeds: list[dict]) -> dict:
         out[label]["per_seed_success"] = [r["success_rate"] for r in rows]
         out[label]["per_seed_collision"] = [r["collision_rate"] for r in rows]
     out["goal_met"] = {k: bool(out[k]["success_rate"] >= 0.9 and out[k]["collision_rate"] <= 0.05)
-                       for k in ("composed", "composed [greedy]") if k in out}
+                       for k in ("composed", "composed [greedy]", "composed + correction",
+                                 "composed + correction [greedy]") if k in out}
     return out
 
 
@@ -170,13 +204,16 @@ def plot(seeds: list[dict], path: Path) -> None:
 
     markers = getattr(make_env(COMBINED).unwrapped.envs[0], "markers", lambda: {})()
     fig, axes = plt.subplots(1, len(POLICIES) + 1, figsize=(4 * (len(POLICIES) + 1), 4))
+    def shown(label: str) -> str:  # the greedy evaluation where there is one
+        return f"{label} [greedy]" if f"{label} [greedy]" in seeds[0]["_paths"] else label
+
     for ax, label in zip(axes, POLICIES, strict=False):
-        for p in seeds[0]["_paths"][label]:
+        for p in seeds[0]["_paths"][shown(label)]:
             ax.plot(p[:, 1], p[:, 0], lw=0.8, alpha=0.7)
         ob = markers.get("obstacle")
         if ob is not None:
             ax.add_patch(plt.Circle((ob["pos"][1], ob["pos"][0]), ob.get("radius", 0.05), color="r", alpha=0.4))
-        ax.set_title(label, fontsize=10)
+        ax.set_title(shown(label), fontsize=9)
         ax.set_xlabel("y (left is +y) [m]")
         ax.set_ylabel("x (forward) [m]")
         ax.set_aspect("equal")
@@ -184,13 +221,14 @@ def plot(seeds: list[dict], path: Path) -> None:
     ax = axes[-1]
     rates = summarize(seeds)
     xs = np.arange(len(POLICIES))
-    ax.bar(xs - 0.2, [rates[k]["success_rate"] for k in POLICIES], 0.4, label="success")
-    ax.bar(xs + 0.2, [rates[k]["collision_rate"] for k in POLICIES], 0.4, label="collision")
+    ax.bar(xs - 0.2, [rates[shown(k)]["success_rate"] for k in POLICIES], 0.4, label="success")
+    ax.bar(xs + 0.2, [rates[shown(k)]["collision_rate"] for k in POLICIES], 0.4, label="collision")
     ax.set_xticks(xs, [k.replace(" on combined", "").replace(" alone", "") for k in POLICIES], rotation=25, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
-    ax.set_title(f"rates over {len(seeds)} seeds", fontsize=10)
-    fig.suptitle("end-effector paths seen from above (seed 0, 10 episodes each) on reach-left+avoid-obstacle")
+    ax.set_title(f"rates over {len(seeds)} seeds (greedy where evaluated)", fontsize=9)
+    fig.suptitle("end-effector paths seen from above (seed 0, 10 episodes each; greedy acting where evaluated) "
+                 "on reach-left+avoid-obstacle")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -33,6 +33,9 @@ def compose(
     batch: Annotated[int, typer.Option(help="States per sampler-fit step.")] = 128,
     seed: Annotated[int, typer.Option(help="Seed of the sampler fit, bounds and evaluation.")] = 0,
     bounds: Annotated[bool, typer.Option(help="Compute the bound report for the card.")] = True,
+    correct: Annotated[bool, typer.Option(
+        help="Fit the divergence correction C (energy Q_Sigma - C) on the parents' stored transitions.")] = False,
+    correction_iterations: Annotated[int, typer.Option(help="Fitted iterations of the correction C.")] = 40,
     bound_iterations: Annotated[int, typer.Option(help="Fitted iterations of the bound network.")] = 30,
     eval_episodes: Annotated[int, typer.Option(help="Episodes on the combined task (0: no evaluation).")] = 20,
     registry: Annotated[
@@ -53,8 +56,9 @@ def compose(
         raise CsqlError(f"compose needs at least two entries (got {len(parents)})")
     if fit_steps < 0:
         raise CsqlError(f"--fit-steps must be >= 0 (got {fit_steps})")
-    if batch <= 0 or eval_episodes < 0 or bound_iterations <= 0:
-        raise CsqlError("--batch and --bound-iterations must be positive, --eval-episodes >= 0")
+    if batch <= 0 or eval_episodes < 0 or bound_iterations <= 0 or correction_iterations <= 0:
+        raise CsqlError("--batch, --bound-iterations and --correction-iterations must be positive, "
+                        "--eval-episodes >= 0")
     w = parse_weights(weights)
     device = resolve_device(device)
     reg = Registry(registry)
@@ -73,7 +77,8 @@ def compose(
     validate_name(name)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     res = compose_entry(loaded, w, fit_steps, warm, seed, batch, bounds=bounds, eval_episodes=eval_episodes,
-                        command=command, bound_iterations=bound_iterations)
+                        command=command, bound_iterations=bound_iterations,
+                        correct=correct, correction_iterations=correction_iterations)
     entry = reg.save(name, res.policy, res.card, res.states)
     _summary(res.card, entry)
 
@@ -95,6 +100,10 @@ def _summary(card: dict, entry) -> None:
                                      f"{fit['wall_s']:.1f} s, 0 env steps")
     else:
         table.add_row("policy", "exact: softmax(Q_Sigma / alpha)")
+    corr = card.get("correction")
+    if corr:
+        table.add_row("divergence correction", f"C fitted on {corr['transitions']} transitions, mean target "
+                                               f"{_fmt(corr['final_target_mean'])} (reward units), 0 env steps")
     b = card.get("bounds") or {}
     if b.get("available"):
         table.add_row("per-step gap g (mean / max)", f"{_fmt(b['step_gap']['mean'])} / {_fmt(b['step_gap']['max'])}")

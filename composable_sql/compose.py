@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from composable_sql.correction import CorrectionNetwork, fit_correction
 from composable_sql.discrete_policy import DiscreteEnergyPolicy, TabularPolicy
 from composable_sql.errors import CsqlError
 from composable_sql.networks import QNetwork, Sampler
@@ -133,6 +134,10 @@ class ComposedPolicy(EnergyPolicy):
     (``act(..., greedy=N)``) ranks N particles of the composed sampler and N of each proposal by
     Q_Sigma, i.e. it picks, among actions some constituent (or the composed sampler) would take,
     the one the sum of Q-functions values most (zero env steps; no fitting needed for them).
+    ``correction`` (optional, hidden sizes ``correction_hidden``): a fitted divergence correction C
+    (``composable_sql.correction``, :func:`add_correction`); when present the energy is
+    Q_Sigma - C (``q_value``: acting, greedy ranking, sampler fit, soft value), while ``q_parts``
+    and the bounds keep the constituents' Q_i.
     """
 
     def __init__(
@@ -146,6 +151,7 @@ class ComposedPolicy(EnergyPolicy):
         sampler_hidden: Sequence[int],
         noise_scale: float = 1.0,
         proposal_hidden: Sequence[Sequence[int]] = (),
+        correction_hidden: Sequence[int] = (),
     ):
         super().__init__(obs_dim, act_dim, tuple(q_hidden[0]), alpha, gamma, noise_scale, tuple(sampler_hidden))
         self.q_hidden = [list(h) for h in q_hidden]
@@ -154,6 +160,16 @@ class ComposedPolicy(EnergyPolicy):
         self.proposal_hidden = [list(h) for h in proposal_hidden]
         self.proposals = nn.ModuleList(Sampler(obs_dim, act_dim, h) for h in self.proposal_hidden)
         self.proposals.requires_grad_(False)
+        self.correction_hidden = [int(h) for h in correction_hidden]
+        self.correction = (
+            CorrectionNetwork(obs_dim, act_dim, tuple(self.correction_hidden)).requires_grad_(False)
+            if self.correction_hidden else None
+        )
+
+    def q_value(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The energy: Q_Sigma(s, a), minus the divergence correction C(s, a) when one is fitted."""
+        q = self.q(obs, act)
+        return q if self.correction is None else q - self.correction(obs, act)
 
     def candidates(self, obs: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
         """n particles of the composed sampler and n of each constituent's sampler: [B, S] -> [B, n (1 + P), A].
@@ -184,6 +200,7 @@ class ComposedPolicy(EnergyPolicy):
             "sampler_hidden": list(self.sampler_hidden),
             "noise_scale": self.noise_scale,
             "proposal_hidden": self.proposal_hidden,
+            "correction_hidden": self.correction_hidden,
         }
 
 
@@ -312,6 +329,33 @@ def fit_composed_sampler(
     result.steps, result.wall_s = steps, time.perf_counter() - t0
     return result
 
+
+
+def add_correction(
+    policy: ComposedPolicy,
+    transitions: dict[str, np.ndarray],
+    seed: int = 0,
+    hidden: Sequence[int] = (64, 64),
+    **kwargs,
+) -> dict:
+    """Fit the divergence correction C of ``policy`` on stored transitions and attach it (in place).
+
+    After this the policy's energy is Q_Sigma - C (``composable_sql.correction``: the exact optimal
+    soft Q of the combined reward when the Q_i are optimal and the data cover the states). Zero env
+    steps; refit the sampler afterwards (``fit_composed_sampler``) to act sampled from the corrected
+    energy. ``kwargs`` go to :func:`composable_sql.correction.fit_correction`. Returns its diagnostics.
+    """
+    if not isinstance(policy, ComposedPolicy):
+        raise CsqlError(f"a divergence correction needs a continuous composed policy, not {type(policy).__name__}")
+    if not math.isclose(sum(policy.weights), 1.0, rel_tol=1e-6):
+        raise CsqlError(f"a divergence correction needs weights summing to 1 (got {sum(policy.weights):g}): "
+                        "the combined reward is then sum_i w_i r_i")
+    if not transitions or len(transitions.get("obs", ())) == 0:
+        raise CsqlError("no stored transitions to fit the divergence correction on (the constituents stored none)")
+    net, diag = fit_correction(policy, transitions, hidden=tuple(hidden), seed=seed, **kwargs)
+    policy.correction = net.requires_grad_(False).to(policy.device)
+    policy.correction_hidden = [int(h) for h in hidden]
+    return diag
 
 # --------------------------------------------------------------------------- discrete (exact)
 class ComposedTabularPolicy(TabularPolicy):

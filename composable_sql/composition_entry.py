@@ -110,12 +110,16 @@ def compose_entry(
     eval_episodes: int = 20,
     command: str = "",
     bound_iterations: int = 30,
+    correct: bool = False,
+    correction_iterations: int = 40,
 ) -> ComposeResult:
     """Check, compose, fit (continuous), bound and evaluate; returns the policy and its card.
 
     warm_start: index of the parent whose sampler initialises the composed sampler (None: fresh).
     The card is kind ``composed`` with ``parents`` (ref, task, weight), ``weights``, ``fit``,
     ``bounds`` (reward units) and ``metrics`` (evaluation on the combined task, when it resolves).
+    correct: fit the divergence correction C on the parents' stored transitions before the sampler
+    (``compose.add_correction``; the energy becomes Q_Sigma - C); its diagnostics go to ``correction``.
     """
     cards = [p.card for p in parents]
     check_compatible(cards, [p.ref for p in parents])
@@ -125,7 +129,11 @@ def compose_entry(
     task = combined_task_name(cards)
     states = _union([p.states for p in parents])
     fit_info: dict = {}
+    correction = None
     if discrete:
+        if correct:
+            raise CsqlError("--correct is for continuous compositions (a discrete composition's Q is a table; "
+                            "its exact bounds are on the card)")
         policy = compose(policies, w)
         bound = discrete_bound_report(policy, task) if bounds else None
     else:
@@ -133,6 +141,8 @@ def compose_entry(
             raise CsqlError("the parents store no replay states, so the composed sampler cannot be fitted "
                             "(retrain them with a state sample, or pass --fit-steps 0)")
         policy = compose(policies, w, warm_start=warm_start, seed=seed)
+        if correct:
+            correction = _correct(policy, parents, seed, correction_iterations)
         fit = fit_composed_sampler(policy, states if states is not None else np.zeros((0, 1)), fit_steps, batch,
                                    kernel_particles, lr=lr, seed=seed)
         fit_info = {"steps": fit.steps, "wall_s": round(fit.wall_s, 3), "batch": batch,
@@ -158,6 +168,7 @@ def compose_entry(
         "parents": [{"ref": p.ref, "task": p.card.get("task"), "weight": wi} for p, wi in zip(parents, w, strict=True)],
         "fit": fit_info,
         "bounds": bound,
+        "correction": correction,
         "metrics": metrics,
         "curve": [],
         "train_steps": 0,
@@ -172,6 +183,21 @@ def _union(arrays: list[np.ndarray | None]) -> np.ndarray | None:
 
 def _reward_terms(cards: list[dict]) -> list[str]:
     return [f"{c.get('task')}/{t}" for c in cards for t in (c.get("reward_terms") or [])]
+
+
+def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:
+    """Fit and attach the divergence correction on the union of the parents' transitions; its card record."""
+    from composable_sql.compose import add_correction
+
+    missing = [p.ref for p in parents if p.transitions is None]
+    if missing:
+        raise CsqlError(f"--correct needs every parent's transition sample; {', '.join(missing)} stores none "
+                        "(train it with csql train to get one)")
+    trans = {k: np.concatenate([np.asarray(p.transitions[k]) for p in parents])
+             for k in ("obs", "act", "next_obs", "terminated")}
+    diag = add_correction(policy, trans, seed=seed, iterations=iterations)
+    return {**diag, "method": "divergence correction (composable_sql.correction): energy Q_Sigma - C, "
+                              "C fitted on the parents' stored transitions, 0 env steps"}
 
 
 def continuous_bound_report(

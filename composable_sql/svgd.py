@@ -107,7 +107,7 @@ def energy_sampler_loss(
     h_floor: float = 1e-3,
     squash_correction: bool = True,
 ) -> tuple[Tensor, Tensor]:
-    """Amortized SVGD of ``policy.sampler`` toward pi ∝ exp(policy.q / policy.alpha).
+    """Amortized SVGD of ``policy.sampler`` toward pi ∝ exp(policy.q_value / policy.alpha).
 
     log p(a) = Q(s, a) / alpha (+ sum_d log(1 - a_d^2), the tanh log-Jacobian the
     reference adds; ``squash_correction``). obs: [B, S]; K = n_particles per state.
@@ -116,7 +116,7 @@ def energy_sampler_loss(
     xi = policy.noise((obs.shape[0], n_particles), generator)
 
     def log_p(a: Tensor) -> Tensor:
-        out = policy.q(obs, a) / policy.alpha
+        out = policy.q_value(obs, a) / policy.alpha  # a composed policy's Q_Sigma (- C if corrected)
         if squash_correction:
             out = out + torch.log1p(-a.pow(2) + 1e-6).sum(-1)
         return out

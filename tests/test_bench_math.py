@@ -54,3 +54,17 @@ def test_read_partial_keeps_the_last_row_per_run_and_per_pretrained_policy(tmp_p
     pre, runs = read_partial(str(path))
     assert [p["path"] for p in pre] == ["b"]
     assert sorted((r["init"], r["auc"]) for r in runs) == [("maxent", 0.7), ("scratch", 0.2)]
+
+
+def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
+    import torch
+
+    from bench.compose_arm import GRID, q_action_range
+
+    def q_parts(obs, act):  # Q_1 = 2 a_x + s_0 (range 4 at every state), Q_2 = 0 (range 0)
+        q1 = 2.0 * act[..., 0] + obs[:, :1]
+        return torch.stack([q1, torch.zeros_like(q1)])
+
+    states = np.random.default_rng(0).normal(size=(300, 4)).astype(np.float32)
+    assert q_action_range(q_parts, states, chunk=64) == pytest.approx([4.0, 0.0])
+    assert GRID.shape == (27, 3) and set(np.unique(GRID)) == {-1.0, 0.0, 1.0}

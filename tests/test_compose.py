@@ -280,6 +280,22 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     card = Registry(root).show("lu-sum")
     assert card["weights"] == [1.0, 1.0] and not card["bounds"]["weights_sum_to_one"]
+    # the divergence correction: fitted, on the card, the entry loads and acts; refused for a sum
+    res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--correct", "--name", "lu-dc",
+                                 "--correction-iterations", "2", "--fit-steps", "5", "--no-bounds",
+                                 "--eval-episodes", "1"])
+    assert res.exit_code == 0, res.output
+    assert "divergence correction" in res.output
+    card = Registry(root).show("lu-dc")
+    assert card["correction"]["iterations"] == 2 and card["networks"]["correction_hidden"] == [64, 64]
+    assert card["correction"]["transitions"] > 0
+    res = runner.invoke(_app(), ["eval", "lu-dc", "--task", "point-reach-left+point-reach-up", "--episodes", "1",
+                                 "--greedy", "4", "--json"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--correct", "--weights", "1,1",
+                                 "--name", "lu-dc-sum", "--fit-steps", "5", "--no-bounds", "--eval-episodes", "0"])
+    assert res.exit_code != 0 and "summing to 1" in res.output and "Traceback" not in res.output
+    assert "lu-dc-sum" not in [e["name"] for e in Registry(root).list()]
     # .pt exports carry their replay samples: composing exports fits and bounds like entries do
     for name in ("point-reach-left", "point-reach-up"):
         assert runner.invoke(_app(), ["registry", "export", name, "-o", str(tmp_path / f"{name}.pt")]).exit_code == 0
