@@ -130,7 +130,7 @@ def _summary(card: dict, entry) -> None:
     if m:
         out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}", markup=False, highlight=False)
         if card.get("action") == "continuous":
-            out_console.print(f"greedy (best of 64 per sampler by Q_Sigma): csql eval {entry.ref} --task {m['task']} "
+            out_console.print(f"greedy (best of 64 per sampler by energy): csql eval {entry.ref} --task {m['task']} "
                               "--greedy 64", markup=False, highlight=False)
 
 

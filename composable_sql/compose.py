@@ -290,12 +290,13 @@ def fit_composed_sampler(
     log_every: int = 50,
     progress: Callable[[int, dict], None] | None = None,
 ) -> FitResult:
-    """Fit ``policy.sampler`` to pi_Sigma ∝ exp(Q_Sigma / alpha) by amortized SVGD (DESIGN §2; paper §4).
+    """Fit ``policy.sampler`` to pi_Sigma ∝ exp(E / alpha), E = ``policy.q_value`` (Q_Sigma, or Q_Sigma - C when
+    corrected), by amortized SVGD (DESIGN §2; paper §4).
 
     No environment interaction: each step draws ``batch`` states uniformly from ``states``
     ([N, S], the union of the constituents' stored replay states), K = ``kernel_particles``
     sampler particles per state, and takes one Adam step on
-    :func:`composable_sql.svgd.amortized_svgd_loss` with log p = Q_Sigma / alpha
+    :func:`composable_sql.svgd.amortized_svgd_loss` with log p = E / alpha
     (+ sum_d log(1 - a_d^2) if ``squash_correction``, the reference's choice, also used in training).
     The Q-networks stay frozen. Returns a :class:`FitResult`.
     """
@@ -313,7 +314,7 @@ def fit_composed_sampler(
     for step in range(1, steps + 1):
         idx = torch.randint(0, obs_all.shape[0], (batch,), generator=gen, device=dev)
         obs = obs_all[idx]
-        # Q_Sigma / alpha is the energy: policy.q is the weighted sum of the frozen constituents
+        # E / alpha is the energy: policy.q_value is the weighted sum of the frozen constituents (- C if corrected)
         loss, direction = energy_sampler_loss(
             policy, obs, kernel_particles, gen, update_ratio, h_floor, squash_correction
         )

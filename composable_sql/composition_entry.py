@@ -224,6 +224,11 @@ def continuous_bound_report(
         report.setdefault("notes", []).append(
             f"fitted C/D use only the transitions of the parents that store them; none from {', '.join(missing)}"
         )
+    if getattr(policy, "correction", None) is not None:
+        report.setdefault("notes", []).append(
+            "the policy carries a divergence correction: the per-step terms and C use Q_Sigma, but D's "
+            "expectations use its sampler, fitted to Q_Sigma - C, not pi_Sigma"
+        )
     report["available"] = True
     report["start_states_from"] = f"resets of {task}" if task else "stored transitions"
     return report

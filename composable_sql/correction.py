@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from composable_sql.errors import CsqlError
 from composable_sql.networks import PairMLP
 from composable_sql.soft_value import sample_uniform_actions
 
@@ -83,10 +84,16 @@ def fit_correction(
     uniform actions per s' and the Q_i there are drawn once; each iteration freezes C at those
     actions, computes the targets and regresses C(s, a) on them for ``steps_per_iteration`` steps.
     ``progress(i, loss)`` is called after each iteration. Returns (network, diagnostics).
+    Starting from C ~ 0, k iterations reach about 1 - gamma^k of the fixed point's size (40 at
+    gamma = 0.99: ~33%), plus the regression error; ``final_target_mean`` shows where it got.
     """
+    for key, value in (("samples", samples), ("iterations", iterations),
+                       ("steps_per_iteration", steps_per_iteration), ("batch", batch)):
+        if int(value) < 1:
+            raise CsqlError(f"the divergence correction needs {key} >= 1 (got {value})")
     w = [float(x) for x in policy.weights]
     if not math.isclose(sum(w), 1.0, rel_tol=1e-6):
-        raise ValueError(f"the divergence correction needs weights summing to 1 (got {sum(w):g})")
+        raise CsqlError(f"the divergence correction needs weights summing to 1 (got {sum(w):g})")
     dev, alpha, gamma = policy.device, float(policy.alpha), float(policy.gamma)
     gen = torch.Generator(device=dev).manual_seed(seed)
     torch.manual_seed(seed)

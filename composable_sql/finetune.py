@@ -165,6 +165,9 @@ def as_energy_policy(policy: nn.Module, card: dict, where: str) -> tuple[EnergyP
             "continuous soft Q, DDPG or composed policies"
         )
     notes: list[str] = []
+    if isinstance(policy, ComposedPolicy) and policy.correction is not None:
+        raise CsqlError(f"cannot fine-tune {where}: it carries a divergence correction (csql compose --correct), "
+                        "which one merged Q-network cannot hold; compose it again without --correct")
     if isinstance(policy, ComposedPolicy):
         q = merge_weighted_q(list(policy.q.parts_q), policy.weights)
         notes.append(f"composed init: Q_Sigma = sum_i w_i Q_i (weights {policy.weights}) merged exactly into one "

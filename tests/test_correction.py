@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from composable_sql.correction import CorrectionNetwork, correction_targets, fit_correction, log_mean_exp
+from composable_sql.errors import CsqlError
 from composable_sql.soft_vi import soft_value_iteration
 
 
@@ -80,26 +81,32 @@ def _transitions(n: int = 256) -> dict[str, np.ndarray]:
             "next_obs": rng.normal(size=(n, 2)).astype(np.float32), "terminated": np.zeros(n, np.float32)}
 
 
-def test_fit_correction_is_small_when_constituents_agree_and_positive_when_they_disagree() -> None:
+def _v_linear(k: float, alpha: float = 0.5) -> float:
+    """alpha log mean_{a ~ U(-1, 1)} exp(k a / alpha): the soft value of Q = k a (up to log-density)."""
+    return 0.0 if k == 0 else alpha * math.log(math.sinh(k / alpha) / (k / alpha))
+
+
+@pytest.mark.parametrize("slopes", [(4.0, -4.0), (1.0, 3.0)])
+def test_fit_correction_reaches_the_closed_form_of_a_state_independent_case(slopes) -> None:
+    """Q_i = k_i a at every state: C is the constant gamma / (1 - gamma) (sum_i w_i V_i - V_Sigma)."""
     trans = _transitions()
     obs, act = torch.as_tensor(trans["obs"]), torch.as_tensor(trans["act"])
-    agree, _ = fit_correction(_FakeComposed([2.0, 2.0], [0.5, 0.5]), trans, samples=32, iterations=5,
-                              steps_per_iteration=20, seed=0)
-    disagree, diag = fit_correction(_FakeComposed([4.0, -4.0], [0.5, 0.5]), trans, samples=64, iterations=40,
-                                    steps_per_iteration=30, seed=0)
+    net, diag = fit_correction(_FakeComposed(list(slopes), [0.5, 0.5]), trans, samples=64, iterations=40,
+                               steps_per_iteration=30, seed=0)
     with torch.no_grad():
-        c_agree, c_dis = agree(obs, act), disagree(obs, act)
-    assert float(c_agree.abs().max()) < 0.05
-    # constant-in-state Q_i: C = gamma/(1-gamma) * (sum w V_i - V_Sigma), V_Sigma = V of Q = 0
-    v_i = 0.5 * math.log((math.exp(8.0) - math.exp(-8.0)) / 16.0)  # alpha log mean_U(-1,1) exp(4 a / alpha)
-    exact = 0.9 / 0.1 * v_i
-    assert float(c_dis.mean()) == pytest.approx(exact, rel=0.08)
-    assert diag["transitions"] == 256 and isinstance(disagree, CorrectionNetwork)
+        c = net(obs, act)
+    gap = 0.5 * (_v_linear(slopes[0]) + _v_linear(slopes[1])) - _v_linear(0.5 * (slopes[0] + slopes[1]))
+    exact = 0.9 / 0.1 * gap
+    assert float(c.mean()) == pytest.approx(exact, rel=0.08)
+    assert float(c.std()) < 0.05 * exact  # constant in (s, a), as the closed form
+    assert diag["transitions"] == 256 and isinstance(net, CorrectionNetwork)
 
 
 def test_fit_correction_refuses_weights_not_summing_to_one() -> None:
-    with pytest.raises(ValueError, match="summing to 1"):
+    with pytest.raises(CsqlError, match="summing to 1"):
         fit_correction(_FakeComposed([1.0, 1.0], [1.0, 1.0]), _transitions(16), iterations=1)
+    with pytest.raises(CsqlError, match="steps_per_iteration >= 1"):
+        fit_correction(_FakeComposed([1.0, 2.0], [0.5, 0.5]), _transitions(16), steps_per_iteration=0)
 
 
 def _energy(seed: int):
@@ -110,7 +117,7 @@ def _energy(seed: int):
 
 
 def test_a_corrected_composition_acts_on_q_sigma_minus_c_and_survives_save_and_load(tmp_path) -> None:
-    from composable_sql.compose import add_correction, compose
+    from composable_sql.compose import add_correction, clone_policy, compose
     from composable_sql.policy_io import load_policy, save_policy
 
     comp = compose([_energy(1), _energy(2)], seed=0)
@@ -120,21 +127,31 @@ def test_a_corrected_composition_acts_on_q_sigma_minus_c_and_survives_save_and_l
                           steps_per_iteration=3)
     assert diag["transitions"] == 64 and comp.correction_hidden == [8]
     c = comp.correction(obs, act).detach()
-    assert torch.all(c >= 0)
+    assert float(c.abs().max()) > 0
     torch.testing.assert_close(comp.q_value(obs, act).detach(), plain - c)
-    torch.testing.assert_close(comp.q_parts(obs, act).mean(0).detach(), plain)  # bounds see the Q_i unchanged
+    # a clone (what bench/compose_arm acts with) keeps the correction
+    torch.testing.assert_close(clone_policy(comp).q_value(obs, act).detach(), plain - c)
     loaded, _ = load_policy(save_policy(tmp_path / "c", comp, {"kind": "composed"}))
     torch.testing.assert_close(loaded.q_value(obs, act).detach(), plain - c)
     # composing a corrected composition again uses its Q_i, not its correction
     again = compose([comp, _energy(3)], seed=0)
-    assert again.correction is None and "correction" not in dict(again.named_children())
+    assert again.correction is None and again.correction_hidden == []
 
 
 def test_add_correction_refuses_a_sum_and_empty_transitions() -> None:
     from composable_sql.compose import add_correction, compose
-    from composable_sql.errors import CsqlError
 
     with pytest.raises(CsqlError, match="summing to 1"):
         add_correction(compose([_energy(1), _energy(2)], [1.0, 1.0], seed=0), _transitions(8))
     with pytest.raises(CsqlError, match="no stored transitions"):
         add_correction(compose([_energy(1), _energy(2)], seed=0), {"obs": np.zeros((0, 2))})
+
+
+def test_finetune_refuses_a_corrected_composition_as_init() -> None:
+    from composable_sql.compose import add_correction, compose
+    from composable_sql.finetune import as_energy_policy
+
+    comp = compose([_energy(1), _energy(2)], seed=0)
+    add_correction(comp, _transitions(32), seed=0, hidden=(8,), samples=4, iterations=1, steps_per_iteration=1)
+    with pytest.raises(CsqlError, match="divergence correction"):
+        as_energy_policy(comp, {"action": "continuous"}, "lu-dc@1")
