@@ -331,7 +331,6 @@ def fit_composed_sampler(
     return result
 
 
-
 def add_correction(
     policy: ComposedPolicy,
     transitions: dict[str, np.ndarray],
@@ -348,15 +347,13 @@ def add_correction(
     """
     if not isinstance(policy, ComposedPolicy):
         raise CsqlError(f"a divergence correction needs a continuous composed policy, not {type(policy).__name__}")
-    if not math.isclose(sum(policy.weights), 1.0, rel_tol=1e-6):
-        raise CsqlError(f"a divergence correction needs weights summing to 1 (got {sum(policy.weights):g}): "
-                        "the combined reward is then sum_i w_i r_i")
     if not transitions or len(transitions.get("obs", ())) == 0:
         raise CsqlError("no stored transitions to fit the divergence correction on (the constituents stored none)")
     net, diag = fit_correction(policy, transitions, hidden=tuple(hidden), seed=seed, **kwargs)
     policy.correction = net.requires_grad_(False).to(policy.device)
     policy.correction_hidden = [int(h) for h in hidden]
     return diag
+
 
 # --------------------------------------------------------------------------- discrete (exact)
 class ComposedTabularPolicy(TabularPolicy):

@@ -185,6 +185,12 @@ def _reward_terms(cards: list[dict]) -> list[str]:
     return [f"{c.get('task')}/{t}" for c in cards for t in (c.get("reward_terms") or [])]
 
 
+def _union_transitions(parents: list[Parent]) -> dict[str, np.ndarray]:
+    """The union of the transition samples of the parents that store one (obs, act, next_obs, terminated)."""
+    have = [p.transitions for p in parents if p.transitions is not None]
+    return {k: np.concatenate([np.asarray(t[k]) for t in have]) for k in ("obs", "act", "next_obs", "terminated")}
+
+
 def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:
     """Fit and attach the divergence correction on the union of the parents' transitions; its card record."""
     from composable_sql.compose import add_correction
@@ -193,9 +199,7 @@ def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iteration
     if missing:
         raise CsqlError(f"--correct needs every parent's transition sample; {', '.join(missing)} stores none "
                         "(train it with csql train to get one)")
-    trans = {k: np.concatenate([np.asarray(p.transitions[k]) for p in parents])
-             for k in ("obs", "act", "next_obs", "terminated")}
-    diag = add_correction(policy, trans, seed=seed, iterations=iterations)
+    diag = add_correction(policy, _union_transitions(parents), seed=seed, iterations=iterations)
     return {**diag, "method": "divergence correction (composable_sql.correction): energy Q_Sigma - C, "
                               "C fitted on the parents' stored transitions, 0 env steps"}
 
@@ -211,12 +215,11 @@ def continuous_bound_report(
     """:func:`composable_sql.bounds_continuous.bound_report` on the parents' transitions (if they stored any)."""
     from composable_sql.bounds_continuous import bound_report
 
-    have = [p.transitions for p in parents if p.transitions is not None]
-    if not have:
+    if all(p.transitions is None for p in parents):
         return {"units": "reward units", "available": False,
                 "reason": "the parents store no transition sample (train them with csql train to get one)"}
     missing = [p.ref for p in parents if p.transitions is None]
-    trans = {k: np.concatenate([np.asarray(t[k]) for t in have]) for k in ("obs", "act", "next_obs", "terminated")}
+    trans = _union_transitions(parents)
     s0 = start_states(task, seed=seed) if task else None
     report = bound_report(policy, trans, states if states is not None else trans["obs"], s0, iterations=iterations,
                           seed=seed)

@@ -29,14 +29,9 @@ from torch import Tensor, nn
 
 from composable_sql.errors import CsqlError
 from composable_sql.networks import PairMLP
-from composable_sql.soft_value import sample_uniform_actions
+from composable_sql.soft_value import sample_uniform_actions, soft_value_importance
 
 CORRECTION_HIDDEN = (64, 64)
-
-
-def log_mean_exp(x: Tensor, alpha: float, dim: int = -1) -> Tensor:
-    """alpha log mean_m exp(x_m / alpha) along ``dim`` (a soft value up to the proposal's log-density)."""
-    return alpha * (torch.logsumexp(x / alpha, dim=dim) - math.log(x.shape[dim]))
 
 
 def correction_targets(
@@ -45,11 +40,12 @@ def correction_targets(
     """y = gamma (1 - term) (sum_i w_i V_i(s') - V_{Sigma - C}(s')) on shared action samples.
 
     q_parts_next [n, B, M]: Q_i(s', a'_m); weights [n] (sum 1); c_next [B, M]: C(s', a'_m);
-    terminated [B] -> [B]. V's are ``log_mean_exp`` over the same M actions (module docstring).
+    terminated [B] -> [B]. Each V is ``soft_value_importance`` over the same M actions with log q = 0:
+    the uniform proposal's log-density cancels in the difference (module docstring).
     """
-    v_parts = log_mean_exp(q_parts_next, alpha)  # [n, B]
+    v_parts = soft_value_importance(q_parts_next, alpha, 0.0)  # [n, B]
     q_sigma = torch.einsum("n,nbm->bm", weights, q_parts_next)
-    v_corrected = log_mean_exp(q_sigma - c_next, alpha)  # [B]
+    v_corrected = soft_value_importance(q_sigma - c_next, alpha, 0.0)  # [B]
     return gamma * (1.0 - terminated) * ((weights[:, None] * v_parts).sum(0) - v_corrected)
 
 
@@ -93,7 +89,8 @@ def fit_correction(
             raise CsqlError(f"the divergence correction needs {key} >= 1 (got {value})")
     w = [float(x) for x in policy.weights]
     if not math.isclose(sum(w), 1.0, rel_tol=1e-6):
-        raise CsqlError(f"the divergence correction needs weights summing to 1 (got {sum(w):g})")
+        raise CsqlError(f"a divergence correction needs weights summing to 1 (got {sum(w):g}): "
+                        "the combined reward is then sum_i w_i r_i")
     dev, alpha, gamma = policy.device, float(policy.alpha), float(policy.gamma)
     gen = torch.Generator(device=dev).manual_seed(seed)
     torch.manual_seed(seed)
@@ -109,7 +106,7 @@ def fit_correction(
     scale = float(y0.abs().mean().clamp_min(1e-6))  # fit in units of the first targets' size
     net = CorrectionNetwork(policy.obs_dim, policy.act_dim, hidden, scale).to(dev)
     opt = torch.optim.Adam(net.net.parameters(), lr=lr)
-    first_mean, losses, means = float(y0.mean()), [], []
+    loss = y = torch.zeros(())
     for i in range(iterations):
         frozen = copy.deepcopy(net).requires_grad_(False)
         with torch.no_grad():
@@ -121,12 +118,9 @@ def fit_correction(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        losses.append(float(loss.detach()) * scale**2)
-        means.append(float(y.mean()))
         if progress is not None:
-            progress(i + 1, losses[-1])
+            progress(i + 1, float(loss.detach()) * scale**2)
     diag = {"transitions": n, "action_samples": samples, "iterations": iterations,
-            "steps_per_iteration": steps_per_iteration, "first_target_mean": first_mean,
-            "final_target_mean": means[-1] if means else first_mean,
-            "final_regression_loss": losses[-1] if losses else None}
+            "steps_per_iteration": steps_per_iteration, "first_target_mean": float(y0.mean()),
+            "final_target_mean": float(y.mean()), "final_regression_loss": float(loss.detach()) * scale**2}
     return net.eval(), diag

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from composable_sql.correction import CorrectionNetwork, correction_targets, fit_correction, log_mean_exp
+from composable_sql.correction import CorrectionNetwork, correction_targets, fit_correction
 from composable_sql.errors import CsqlError
 from composable_sql.soft_vi import soft_value_iteration
 
@@ -55,12 +55,6 @@ def test_targets_vanish_for_identical_constituents_and_at_termination() -> None:
     other = torch.cat([q, torch.randn(1, 5, 16, generator=gen)])
     y_term = correction_targets(other, w, torch.zeros(5, 16), 0.5, 0.99, torch.ones(5))
     assert torch.equal(y_term, torch.zeros(5))
-
-
-def test_log_mean_exp_matches_its_formula() -> None:
-    x = torch.tensor([[0.0, 1.0, -2.0]])
-    expected = 0.3 * math.log(np.mean(np.exp(np.array([0.0, 1.0, -2.0]) / 0.3)))
-    assert float(log_mean_exp(x, 0.3)) == pytest.approx(expected, rel=1e-6)
 
 
 class _FakeComposed:
