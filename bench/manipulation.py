@@ -10,6 +10,7 @@ Both count an episode a success if ``info['success']`` was true at any step.
 
     python bench/manipulation.py --seeds 3 --jobs 2
     python bench/manipulation.py --tasks mw/reach-v3 --budgets 10000,20000,30000
+    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-h256,sb3_sac --name manipulation_mw_h256
 
 Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
 manipulation.png (success and return vs env steps and vs wall time, one column per task).
@@ -29,6 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.common import RESULTS, command, machine, write_json  # noqa: E402
 
 DEFAULT_TASKS = ("reach-left", "avoid-obstacle", "reach-left+avoid-obstacle", "mw/reach-v3")
+SQL_VARIANTS = {"sql": [], "sql-h256": ["hidden=256,256", "batch_size=256"]}
+"""Our learners: ``csql train``'s defaults, or with these ``--set`` overrides (sql-h256: SAC's 2x256, batch 256)."""
+LEARNERS = (*SQL_VARIANTS, "sb3_sac")
 EVAL_SEED = 7919  # the training loop's evaluation seed offset (seed + 7919), used for SB3 too
 
 
@@ -54,7 +58,7 @@ def budget_points(task: str, budgets: list[int] | None) -> list[int]:
     return [steps // 4, steps // 2, 3 * steps // 4, steps]
 
 
-def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
+def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int, learner: str = "sql") -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -67,11 +71,12 @@ def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: in
     for p in points:
         every = gcd(every, p)
     t0 = time.perf_counter()
-    out = train_on_task(task, "sql", steps=points[-1], seed=seed,
+    out = train_on_task(task, "sql", steps=points[-1], seed=seed, overrides=SQL_VARIANTS[learner],
                         train_overrides={"eval_every": every, "eval_episodes": episodes})
     keep = set(points)
     curve = [_row(r) for r in out.result.curve if r["step"] in keep]
-    return {"learner": "sql", "task": task, "seed": seed, "curve": curve, "wall_s": round(time.perf_counter() - t0, 1)}
+    return {"learner": learner, "overrides": SQL_VARIANTS[learner], "task": task, "seed": seed, "curve": curve,
+            "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 def _row(r: dict) -> dict:
@@ -109,8 +114,10 @@ def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int
 
 def _job(args) -> dict:
     learner, task, seed, points, episodes, threads = args
-    fn = run_ours if learner == "sql" else run_sac
-    row = fn(task, seed, points, episodes, threads)
+    if learner in SQL_VARIANTS:
+        row = run_ours(task, seed, points, episodes, threads, learner)
+    else:
+        row = run_sac(task, seed, points, episodes, threads)
     last = row["curve"][-1]
     print(f"{learner:8s} {task:28s} seed {seed}: success {last['success_rate']:.2f} return {last['mean_return']:.1f} "
           f"at {last['step']} steps, {last['train_wall_s']:.0f} s train", flush=True)
@@ -148,7 +155,7 @@ def plot(runs: list[dict], path: Path) -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in runs))
     fig, axes = plt.subplots(3, len(tasks), figsize=(4.2 * len(tasks), 10), squeeze=False)
-    colors = {"sql": "tab:blue", "sb3_sac": "tab:orange"}
+    colors = {"sql": "tab:blue", "sql-h256": "tab:green", "sb3_sac": "tab:orange"}
     for j, task in enumerate(tasks):
         for r in (r for r in runs if r["task"] == task):
             steps = [c["step"] for c in r["curve"]]
@@ -198,7 +205,7 @@ def merge(names: list[str], name: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated task names")
-    ap.add_argument("--learners", default="sql,sb3_sac")
+    ap.add_argument("--learners", default="sql,sb3_sac", help=f"comma-separated, of {', '.join(LEARNERS)}")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--budgets", default="", help="comma-separated env-step budget points (default: per task)")
     ap.add_argument("--mw-budgets", default="10000,20000,30000", help="budget points for mw/ tasks")
@@ -213,6 +220,9 @@ def main() -> None:
         merge(args.merge.split(","), args.name)
         return
 
+    unknown = [x for x in args.learners.split(",") if x not in LEARNERS]
+    if unknown:
+        ap.error(f"unknown learner(s) {', '.join(unknown)}; known: {', '.join(LEARNERS)}")
     budgets = [int(b) for b in args.budgets.split(",") if b]
     mw_budgets = [int(b) for b in args.mw_budgets.split(",") if b]
     jobs = []

@@ -68,3 +68,13 @@ def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
     states = np.random.default_rng(0).normal(size=(300, 4)).astype(np.float32)
     assert q_action_range(q_parts, states, chunk=64) == pytest.approx([4.0, 0.0])
     assert GRID.shape == (27, 3) and set(np.unique(GRID)) == {-1.0, 0.0, 1.0}
+
+
+def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
+    from bench.manipulation import SQL_VARIANTS
+    from composable_sql.algos import prepare
+
+    _, _, cfg, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql-h256"])
+    assert cfg.hidden == (256, 256) and cfg.batch_size == 256
+    _, _, default, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql"])
+    assert default.hidden != cfg.hidden
