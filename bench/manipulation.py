@@ -177,7 +177,7 @@ def plot(runs: list[dict], path: Path) -> None:
         for i in range(2):
             axes[i, j].set_ylim(-0.05, 1.05)
         axes[0, j].legend(fontsize=8)
-    fig.suptitle("ours (SQL, stochastic policy) vs SB3 SAC (deterministic eval), one line per seed")
+    fig.suptitle("ours (SQL, stochastic policy) vs SB3 SAC\n(deterministic eval), one line per seed", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
