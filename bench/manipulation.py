@@ -3,9 +3,10 @@
 For each task, seed and learner: train from scratch and evaluate ``--eval-episodes``
 episodes (new reset seeds, the same for both learners) at every budget point; record
 success rate, mean return and the training wall time (evaluation excluded) at each point.
-Ours is `csql train`'s learner with the task's defaults (its stochastic policy is what is
-evaluated); the peer is Stable-Baselines3 SAC with its defaults (2x256, batch 256, automatic
-entropy, learning_starts 100), evaluated deterministically as SB3's `evaluate_policy` does.
+Ours is `csql train`'s learner with the task's defaults, or a named variant of it (``SQL_VARIANTS``,
+picked by ``--learners``); its stochastic policy is what is evaluated. The peer is Stable-Baselines3
+SAC with its defaults (2x256, batch 256, automatic entropy, learning_starts 100),
+evaluated deterministically as SB3's `evaluate_policy` does.
 Both count an episode a success if ``info['success']`` was true at any step.
 
     python bench/manipulation.py --seeds 3 --jobs 2
