@@ -7,11 +7,14 @@ Ours is `csql train`'s learner with the task's defaults, or a named variant of i
 picked by ``--learners``); its stochastic policy is what is evaluated. The peer is Stable-Baselines3
 SAC with its defaults (2x256, batch 256, automatic entropy, learning_starts 100),
 evaluated deterministically as SB3's `evaluate_policy` does.
-Both count an episode a success if ``info['success']`` was true at any step.
+Both count an episode a success if ``info['success']`` was true at any step. ``--both-modes`` also evaluates
+each in its other action mode (ours with xi = 0, SAC sampled), on the same episode seeds, as ``other_*`` fields.
 
     python bench/manipulation.py --seeds 3 --jobs 2
     python bench/manipulation.py --tasks mw/reach-v3 --budgets 10000,20000,30000
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-h256,sb3_sac --name manipulation_mw_h256
+    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-twin,sql-twin-sp,sb3_sac \\
+        --name manipulation_mw_twin
 
 Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
 manipulation.png (success and return vs env steps and vs wall time, one column per task).
@@ -31,8 +34,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.common import RESULTS, command, machine, write_json  # noqa: E402
 
 DEFAULT_TASKS = ("reach-left", "avoid-obstacle", "reach-left+avoid-obstacle", "mw/reach-v3")
-SQL_VARIANTS = {"sql": [], "sql-h256": ["hidden=256,256", "batch_size=256"]}
-"""Our learners: ``csql train``'s defaults, or with these ``--set`` overrides (sql-h256: SAC's 2x256, batch 256)."""
+SQL_VARIANTS = {
+    "sql": [],
+    "sql-h256": ["hidden=256,256", "batch_size=256"],
+    "sql-sp": ["value_proposal=sampler"],
+    "sql-twin": ["twin_q=true"],
+    "sql-twin-sp": ["twin_q=true", "value_proposal=sampler"],
+}
+"""Our learners: ``csql train``'s defaults, or with these ``--set`` overrides (sql-h256: SAC's 2x256, batch 256;
+sql-sp: the sampler-fitted proposal for the TD target's soft value; sql-twin: clipped double Q; sql-twin-sp: both)."""
 LEARNERS = (*SQL_VARIANTS, "sb3_sac")
 EVAL_SEED = 7919  # the training loop's evaluation seed offset (seed + 7919), used for SB3 too
 
@@ -59,7 +69,9 @@ def budget_points(task: str, budgets: list[int] | None) -> list[int]:
     return [steps // 4, steps // 2, 3 * steps // 4, steps]
 
 
-def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int, learner: str = "sql") -> dict:
+def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int, learner: str = "sql",
+             both_modes: bool = False) -> dict:
+    """``both_modes``: also evaluate with xi = 0 (the sampler's deterministic action) at every point."""
     import torch
 
     torch.set_num_threads(threads)
@@ -67,17 +79,37 @@ def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: in
     from math import gcd
 
     from composable_sql.algos import train_on_task
+    from composable_sql.evaluation import rollout, summarize
+    from composable_sql.tasks import get_task, make_env
 
     every = 0
     for p in points:
         every = gcd(every, p)
+    other: dict[int, dict] = {}
+    on_eval = None
+    if both_modes:  # the training loop excludes this evaluation's time from train_wall_s, like its own
+        spec, det_env = get_task(task), make_env(task)
+
+        def on_eval(t: int, policy) -> None:
+            if t in points:
+                other[t] = summarize(rollout(policy, det_env, episodes, seed + EVAL_SEED, deterministic=True),
+                                     spec.metrics)
+
     t0 = time.perf_counter()
     out = train_on_task(task, "sql", steps=points[-1], seed=seed, overrides=SQL_VARIANTS[learner],
-                        train_overrides={"eval_every": every, "eval_episodes": episodes})
+                        train_overrides={"eval_every": every, "eval_episodes": episodes}, on_eval=on_eval)
     keep = set(points)
-    curve = [_row(r) for r in out.result.curve if r["step"] in keep]
+    curve = [_with_other(_row(r), other.get(r["step"]), "deterministic") for r in out.result.curve
+             if r["step"] in keep]
     return {"learner": learner, "overrides": SQL_VARIANTS[learner], "task": task, "seed": seed, "curve": curve,
             "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _with_other(row: dict, ev: dict | None, mode: str) -> dict:
+    """Add the other action mode's success and return to a curve row (``--both-modes``)."""
+    if ev is not None:
+        row.update(other_mode=mode, other_success_rate=ev["success_rate"], other_mean_return=ev["mean_return"])
+    return row
 
 
 def _row(r: dict) -> dict:
@@ -88,7 +120,8 @@ def _row(r: dict) -> dict:
     return row
 
 
-def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
+def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int, both_modes: bool = False) -> dict:
+    """``both_modes``: also evaluate SAC's stochastic policy (sampled actions) at every point."""
     import torch
 
     torch.set_num_threads(threads)
@@ -108,17 +141,22 @@ def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int
         t_train += time.perf_counter() - s0
         done = p
         ev = summarize(rollout(SB3Policy(model), eval_env, episodes, seed + EVAL_SEED), spec.metrics)
-        curve.append(_row({"step": p, "train_wall_s": t_train, **ev}))
+        sampled = None
+        if both_modes:  # SB3 samples from torch's global RNG, which its training uses too: restore it after
+            with torch.random.fork_rng(devices=[]):
+                sampled = summarize(rollout(SB3Policy(model, deterministic=False), eval_env, episodes,
+                                            seed + EVAL_SEED), spec.metrics)
+        curve.append(_with_other(_row({"step": p, "train_wall_s": t_train, **ev}), sampled, "stochastic"))
     wall = round(time.perf_counter() - t0, 1)
     return {"learner": "sb3_sac", "task": task, "seed": seed, "curve": curve, "wall_s": wall}
 
 
 def _job(args) -> dict:
-    learner, task, seed, points, episodes, threads = args
+    learner, task, seed, points, episodes, threads, both_modes = args
     if learner in SQL_VARIANTS:
-        row = run_ours(task, seed, points, episodes, threads, learner)
+        row = run_ours(task, seed, points, episodes, threads, learner, both_modes)
     else:
-        row = run_sac(task, seed, points, episodes, threads)
+        row = run_sac(task, seed, points, episodes, threads, both_modes)
     last = row["curve"][-1]
     print(f"{learner:8s} {task:28s} seed {seed}: success {last['success_rate']:.2f} return {last['mean_return']:.1f} "
           f"at {last['step']} steps, {last['train_wall_s']:.0f} s train", flush=True)
@@ -145,6 +183,10 @@ def summary(runs: list[dict]) -> dict:
                 "seeds": len(rs), "steps": steps, "success_mean": mean("success_rate"),
                 "return_mean": mean("mean_return"), "train_wall_s_mean": mean("train_wall_s"),
             }
+            if all("other_success_rate" in c for x in rs for c in x["curve"]):  # --both-modes
+                table[task][learner].update(other_mode=rs[0]["curve"][0]["other_mode"],
+                                            other_success_mean=mean("other_success_rate"),
+                                            other_return_mean=mean("other_mean_return"))
     return table
 
 
@@ -156,7 +198,9 @@ def plot(runs: list[dict], path: Path) -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in runs))
     fig, axes = plt.subplots(3, len(tasks), figsize=(4.2 * len(tasks), 10), squeeze=False)
-    colors = {"sql": "tab:blue", "sql-h256": "tab:green", "sb3_sac": "tab:orange"}
+    colors = {"sql": "tab:blue", "sql-h256": "tab:green", "sql-sp": "tab:brown", "sql-twin": "tab:red",
+              "sql-twin-sp": "tab:purple", "sb3_sac": "tab:orange"}
+    both = any("other_success_rate" in c for r in runs for c in r["curve"])
     for j, task in enumerate(tasks):
         for r in (r for r in runs if r["task"] == task):
             steps = [c["step"] for c in r["curve"]]
@@ -166,6 +210,9 @@ def plot(runs: list[dict], path: Path) -> None:
             label = r["learner"] if r["seed"] == 0 else None
             kw = dict(color=colors.get(r["learner"], "k"), marker="o", ms=3, alpha=0.8, label=label)
             axes[0, j].plot(steps, succ, **kw)
+            if both:  # the other action mode, dashed (ours xi = 0, SAC sampled)
+                other = [c.get("other_success_rate", float("nan")) for c in r["curve"]]
+                axes[0, j].plot(steps, other, **{**kw, "ls": "--", "alpha": 0.5, "label": None})
             axes[1, j].plot(wall, succ, **kw)
             axes[2, j].plot(steps, ret, **kw)
         axes[0, j].set_title(task, fontsize=10)
@@ -178,7 +225,10 @@ def plot(runs: list[dict], path: Path) -> None:
         for i in range(2):
             axes[i, j].set_ylim(-0.05, 1.05)
         axes[0, j].legend(fontsize=8)
-    fig.suptitle("ours (SQL, stochastic policy) vs SB3 SAC\n(deterministic eval), one line per seed", fontsize=10)
+    title = "ours (SQL, stochastic policy) vs SB3 SAC\n(deterministic eval), one line per seed"
+    if both:
+        title += "\ndashed: the other mode (ours xi = 0, SAC sampled)"
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -211,6 +261,8 @@ def main() -> None:
     ap.add_argument("--budgets", default="", help="comma-separated env-step budget points (default: per task)")
     ap.add_argument("--mw-budgets", default="10000,20000,30000", help="budget points for mw/ tasks")
     ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--both-modes", action="store_true",
+                    help="also evaluate each learner in its other action mode (ours xi = 0, SAC sampled)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="manipulation")
@@ -231,7 +283,7 @@ def main() -> None:
         points = budget_points(task, mw_budgets if task.startswith("mw/") and not budgets else budgets)
         for learner in args.learners.split(","):
             for seed in range(args.seeds):
-                jobs.append((learner, task, seed, points, args.eval_episodes, args.threads))
+                jobs.append((learner, task, seed, points, args.eval_episodes, args.threads, args.both_modes))
     # task by task, seed by seed, both learners side by side: an interrupted run still has pairs
     jobs.sort(key=lambda j: (args.tasks.split(",").index(j[1]), j[2]))
     t0 = time.perf_counter()

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from composable_sql.networks import QNetwork, soft_update
 from composable_sql.networks import fused_adam_ok as _fused
-from composable_sql.networks import soft_update
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
@@ -58,6 +58,8 @@ class SQLConfig:
     """Target update: 1.0 = hard copy (reference); < 1 = Polyak averaging with this rate."""
     grad_clip: float = 0.0
     """Clip Q and sampler gradient norms to this value (0 = no clipping)."""
+    twin_q: bool = False
+    """Clipped double Q (TD3/SAC): a second Q net; the TD target uses min(Q1', Q2') per action. The policy keeps Q1."""
 
 
 class SoftQLearner:
@@ -79,7 +81,16 @@ class SoftQLearner:
                 raise ValueError(f"policy is {policy.obs_dim}->{policy.act_dim}-d, the learner {obs_dim}->{act_dim}-d")
             self.policy = policy.to(self.device)
         self.q_target = copy.deepcopy(self.policy.q).requires_grad_(False)
-        self.q_opt = torch.optim.Adam(self.policy.q.parameters(), lr=cfg.qf_lr, fused=_fused(self.device))
+        q_params = list(self.policy.q.parameters())
+        self.q2: QNetwork | None = None
+        if cfg.twin_q:
+            # The second Q always starts from its own init (seed + 3): a copy of Q1 would get the same
+            # gradients on the same batches and stay equal to it, and the min would do nothing.
+            with seeded(seed + 3):
+                self.q2 = QNetwork(obs_dim, act_dim, cfg.hidden).to(self.device)
+            self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
+            q_params += list(self.q2.parameters())
+        self.q_opt = torch.optim.Adam(q_params, lr=cfg.qf_lr, fused=_fused(self.device))
         self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
         self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
@@ -102,15 +113,20 @@ class SoftQLearner:
                 pol, batch["next_obs"], cfg.value_particles, self.gen, cfg.value_proposal
             )
             q_next = self.q_target(batch["next_obs"], acts)  # [B, M]
+            if self.q2 is not None:  # clipped double Q: min over the two target nets, per action
+                q_next = torch.minimum(q_next, self.q2_target(batch["next_obs"], acts))
             v_next = soft_value_importance(q_next, self.alpha, log_q)  # [B]
             return soft_bellman_target(batch["rew"], batch["terminated"], v_next, cfg.gamma)
 
     def q_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """0.5 (Q(s, a) - y)^2, mean over the batch. Returns (loss, Q(s, a))."""
+        """0.5 (Q(s, a) - y)^2, mean over the batch (summed over Q1 and Q2 with twin_q). Returns (loss, Q1(s, a))."""
         y = self.td_target(batch)
         q = self.policy.q(batch["obs"], batch["act"])
         assert q.shape == y.shape, (q.shape, y.shape)
-        return 0.5 * (q - y).pow(2).mean(), q
+        loss = 0.5 * (q - y).pow(2).mean()
+        if self.q2 is not None:
+            loss = loss + 0.5 * (self.q2(batch["obs"], batch["act"]) - y).pow(2).mean()
+        return loss, q
 
     # -- sampler step -----------------------------------------------------------
     def sampler_loss(self, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -129,6 +145,8 @@ class SoftQLearner:
         self.q_opt.zero_grad(set_to_none=True)
         q_loss.backward()
         self._clip(self.policy.q)
+        if self.q2 is not None:
+            self._clip(self.q2)
         self.q_opt.step()
 
         s_loss, _ = self.sampler_loss(batch["obs"])
@@ -150,10 +168,14 @@ class SoftQLearner:
     def update_target(self) -> None:
         """Hard copy (tau = 1) or Polyak: theta' <- tau theta + (1 - tau) theta'."""
         soft_update(self.q_target, self.policy.q, self.cfg.target_tau)
+        if self.q2 is not None:
+            soft_update(self.q2_target, self.q2, self.cfg.target_tau)
 
     # -- checkpoint -------------------------------------------------------------
     def state_dict(self) -> dict:
+        twin = {} if self.q2 is None else {"q2": self.q2.state_dict(), "q2_target": self.q2_target.state_dict()}
         return {
+            **twin,
             "policy": self.policy.state_dict(),
             "q_target": self.q_target.state_dict(),
             "q_opt": self.q_opt.state_dict(),
@@ -167,6 +189,9 @@ class SoftQLearner:
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])
         self.q_target.load_state_dict(state["q_target"])
+        if self.q2 is not None:
+            self.q2.load_state_dict(state["q2"])
+            self.q2_target.load_state_dict(state["q2_target"])
         self.q_opt.load_state_dict(state["q_opt"])
         self.s_opt.load_state_dict(state["s_opt"])
         self.gen.set_state(state["gen"])

@@ -77,4 +77,21 @@ def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
     _, _, cfg, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql-h256"])
     assert cfg.hidden == (256, 256) and cfg.batch_size == 256
     _, _, default, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql"])
-    assert default.hidden != cfg.hidden
+    assert default.hidden != cfg.hidden and not default.twin_q
+    _, _, twin, _, _ = prepare("mw/reach-v3", "sql", overrides=SQL_VARIANTS["sql-twin-sp"])
+    assert twin.twin_q and twin.value_proposal == "sampler" and twin.target_tau == 0.005  # task defaults kept
+
+
+def test_manipulation_both_modes_adds_the_other_action_mode_to_every_point():
+    from bench.manipulation import run_ours, summary
+
+    row = run_ours("multigoal", 0, [30, 60], 2, 1, "sql", both_modes=True)
+    assert [c["step"] for c in row["curve"]] == [30, 60]
+    assert all(c["other_mode"] == "deterministic" and 0 <= c["other_success_rate"] <= 1 for c in row["curve"])
+    plain = run_ours("multigoal", 0, [30, 60], 2, 1, "sql")
+    assert "other_success_rate" not in plain["curve"][0]
+    # the extra evaluation leaves training alone: the sampled-mode numbers are the same
+    assert [c["mean_return"] for c in plain["curve"]] == [c["mean_return"] for c in row["curve"]]
+    table = summary([row])["multigoal"]["sql"]
+    assert table["other_mode"] == "deterministic" and len(table["other_success_mean"]) == 2
+    assert "other_mode" not in summary([plain])["multigoal"]["sql"]

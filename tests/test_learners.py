@@ -77,9 +77,10 @@ def test_same_seed_gives_identical_parameters(algo):
     assert not torch.equal(params(a.policy), params(c.policy))
 
 
-@pytest.mark.parametrize("algo", ["sql", "ddpg"])
+@pytest.mark.parametrize("algo", ["sql", "sql-twin", "ddpg"])
 def test_train_then_resume_equals_one_long_run(algo, tmp_path):
-    sets = TINY_SQL if algo == "sql" else ["hidden=32,32", "batch_size=32"]
+    sets = {"sql": TINY_SQL, "sql-twin": [*TINY_SQL, "twin_q=true"], "ddpg": ["hidden=32,32", "batch_size=32"]}[algo]
+    algo = algo.removesuffix("-twin")
     full = train_on_task("multigoal", algo, steps=260, seed=1, overrides=sets, train_overrides=LOOP)
     ck = tmp_path / "ck.pt"
     # 130 steps is mid-episode (horizon 30), so the resume must rebuild the episode state
@@ -96,3 +97,28 @@ def test_resume_refuses_a_checkpoint_of_another_config(tmp_path):
     train_on_task("multigoal", "sql", steps=60, seed=1, overrides=TINY_SQL, train_overrides=LOOP, checkpoint=ck)
     with pytest.raises(CsqlError, match="checkpoint was made with"):
         train_on_task("multigoal", "sql", steps=80, seed=2, overrides=TINY_SQL, train_overrides=LOOP, resume=ck)
+
+
+def test_twin_q_target_is_the_soft_value_of_the_min_of_the_two_target_nets():
+    """Clipped double Q: y = r + gamma V(s'), V from min(Q1', Q2') at the same proposal actions."""
+    from composable_sql.policy import propose_actions
+    from composable_sql.soft_value import soft_value_importance
+
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=0.9, twin_q=True), "cpu", 0)
+    assert not torch.equal(params(learner.q2), params(learner.policy.q))  # own init, else the min is a no-op
+    b = {**batch_of(), "terminated": torch.zeros(2)}
+    learner.gen.manual_seed(5)
+    y = learner.td_target(b)
+    learner.gen.manual_seed(5)
+    acts, log_q = propose_actions(learner.policy, b["next_obs"], learner.cfg.value_particles, learner.gen, "uniform")
+    q1, q2 = learner.q_target(b["next_obs"], acts), learner.q2_target(b["next_obs"], acts)
+    assert (q1 != q2).any()
+    want = b["rew"] + 0.9 * soft_value_importance(torch.minimum(q1, q2), 0.5, log_q)
+    torch.testing.assert_close(y, want)
+    single = b["rew"] + 0.9 * soft_value_importance(q1, 0.5, log_q)
+    assert (y <= single + 1e-6).all()
+    # one update moves both Q nets and leaves the targets until the next target update
+    q2_before, t2_before = params(learner.q2), params(learner.q2_target)
+    learner.update({**b, "obs": torch.randn(2, 2), "act": torch.rand(2, 2) * 2 - 1})
+    assert not torch.equal(params(learner.q2), q2_before)
+    assert torch.equal(params(learner.q2_target), t2_before)
