@@ -15,6 +15,8 @@ each in its other action mode (ours with xi = 0, SAC sampled), on the same episo
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-h256,sb3_sac --name manipulation_mw_h256
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-twin,sql-twin-sp,sb3_sac \\
         --name manipulation_mw_twin
+    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-sp,sql-twin-sp,sb3_sac --both-modes \\
+        --name manipulation_mw_modes
 
 Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
 manipulation.png (success and return vs env steps and vs wall time, one column per task).

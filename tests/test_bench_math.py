@@ -82,16 +82,22 @@ def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
     assert twin.twin_q and twin.value_proposal == "sampler" and twin.target_tau == 0.005  # task defaults kept
 
 
-def test_manipulation_both_modes_adds_the_other_action_mode_to_every_point():
-    from bench.manipulation import run_ours, summary
+def test_manipulation_both_modes_adds_the_other_action_mode_to_every_point(monkeypatch):
+    import bench.manipulation as bm
+    from tests.helpers import TINY_SQL
 
-    row = run_ours("multigoal", 0, [30, 60], 2, 1, "sql", both_modes=True)
+    # a tiny variant that acts with its sampler and updates from step 10, so the second evaluation
+    # would show in the sampled numbers if it touched the learner's noise or networks
+    monkeypatch.setitem(bm.SQL_VARIANTS, "tiny", [*TINY_SQL, "warmup_steps=10", "learning_starts=10"])
+    row = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny", both_modes=True)
     assert [c["step"] for c in row["curve"]] == [30, 60]
     assert all(c["other_mode"] == "deterministic" and 0 <= c["other_success_rate"] <= 1 for c in row["curve"])
-    plain = run_ours("multigoal", 0, [30, 60], 2, 1, "sql")
+    plain = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny")
     assert "other_success_rate" not in plain["curve"][0]
     # the extra evaluation leaves training alone: the sampled-mode numbers are the same
     assert [c["mean_return"] for c in plain["curve"]] == [c["mean_return"] for c in row["curve"]]
-    table = summary([row])["multigoal"]["sql"]
+    # and it is another evaluation: xi = 0 acts differently from the sampled policy
+    assert [c["other_mean_return"] for c in row["curve"]] != [c["mean_return"] for c in row["curve"]]
+    table = bm.summary([row])["multigoal"]["tiny"]
     assert table["other_mode"] == "deterministic" and len(table["other_success_mean"]) == 2
-    assert "other_mode" not in summary([plain])["multigoal"]["sql"]
+    assert "other_mode" not in bm.summary([plain])["multigoal"]["tiny"]
