@@ -17,6 +17,8 @@ each in its other action mode (ours with xi = 0, SAC sampled), on the same episo
         --name manipulation_mw_twin
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-sp,sql-twin-sp,sb3_sac --both-modes \\
         --name manipulation_mw_modes
+    python bench/manipulation.py --tasks mw/reach-v3 --variant 'sql-a03:alpha=0.3' \\
+        --variant 'sql-a03-utd2:alpha=0.3;updates_per_step=2' --learners sql-a03,sql-a03-utd2,sb3_sac
 
 Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
 manipulation.png (success and return vs env steps and vs wall time, one column per task).
@@ -72,8 +74,9 @@ def budget_points(task: str, budgets: list[int] | None) -> list[int]:
 
 
 def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int, learner: str = "sql",
-             both_modes: bool = False) -> dict:
-    """``both_modes``: also evaluate with xi = 0 (the sampler's deterministic action) at every point."""
+             both_modes: bool = False, overrides: list[str] | None = None) -> dict:
+    """``both_modes``: also evaluate with xi = 0 (the sampler's deterministic action) at every point.
+    ``overrides``: the learner's ``--set`` list (default: ``SQL_VARIANTS[learner]``)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -97,13 +100,15 @@ def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: in
                 other[t] = summarize(rollout(policy, det_env, episodes, seed + EVAL_SEED, deterministic=True),
                                      spec.metrics)
 
+    if overrides is None:
+        overrides = SQL_VARIANTS[learner]
     t0 = time.perf_counter()
-    out = train_on_task(task, "sql", steps=points[-1], seed=seed, overrides=SQL_VARIANTS[learner],
+    out = train_on_task(task, "sql", steps=points[-1], seed=seed, overrides=overrides,
                         train_overrides={"eval_every": every, "eval_episodes": episodes}, on_eval=on_eval)
     keep = set(points)
     curve = [_with_other(_row(r), other.get(r["step"]), "deterministic") for r in out.result.curve
              if r["step"] in keep]
-    return {"learner": learner, "overrides": SQL_VARIANTS[learner], "task": task, "seed": seed, "curve": curve,
+    return {"learner": learner, "overrides": overrides, "task": task, "seed": seed, "curve": curve,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -153,10 +158,24 @@ def run_sac(task: str, seed: int, points: list[int], episodes: int, threads: int
     return {"learner": "sb3_sac", "task": task, "seed": seed, "curve": curve, "wall_s": wall}
 
 
+def parse_variants(specs: list[str]) -> dict[str, list[str]]:
+    """``NAME:key=val;key=val`` -> {NAME: ["key=val", ...]} (``--variant``); names must be new and overrides given."""
+    out: dict[str, list[str]] = {}
+    for spec in specs:
+        name, sep, body = spec.partition(":")
+        sets = [x.strip() for x in body.split(";") if x.strip()]
+        if not sep or not name or not sets or any("=" not in x for x in sets):
+            raise ValueError(f"--variant {spec!r}: expected NAME:KEY=VAL;KEY=VAL")
+        if name in LEARNERS or name in out or "," in name:
+            raise ValueError(f"--variant {spec!r}: name {name!r} is taken or has a comma")
+        out[name] = sets
+    return out
+
+
 def _job(args) -> dict:
-    learner, task, seed, points, episodes, threads, both_modes = args
-    if learner in SQL_VARIANTS:
-        row = run_ours(task, seed, points, episodes, threads, learner, both_modes)
+    learner, task, seed, points, episodes, threads, both_modes, overrides = args
+    if overrides is not None:
+        row = run_ours(task, seed, points, episodes, threads, learner, both_modes, overrides)
     else:
         row = run_sac(task, seed, points, episodes, threads, both_modes)
     last = row["curve"][-1]
@@ -202,6 +221,9 @@ def plot(runs: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(3, len(tasks), figsize=(4.2 * len(tasks), 10), squeeze=False)
     colors = {"sql": "tab:blue", "sql-h256": "tab:green", "sql-sp": "tab:brown", "sql-twin": "tab:red",
               "sql-twin-sp": "tab:purple", "sb3_sac": "tab:orange"}
+    spare = iter(["tab:cyan", "tab:olive", "tab:pink", "tab:gray", "k", "gold", "navy", "lime"] * 4)
+    for learner in dict.fromkeys(r["learner"] for r in runs):  # --variant learners: the next spare colour
+        colors.setdefault(learner, next(spare))
     both = any("other_success_rate" in c for r in runs for c in r["curve"])
     for j, task in enumerate(tasks):
         for r in (r for r in runs if r["task"] == task):
@@ -210,7 +232,7 @@ def plot(runs: list[dict], path: Path) -> None:
             succ = [c["success_rate"] for c in r["curve"]]
             ret = [c["mean_return"] for c in r["curve"]]
             label = r["learner"] if r["seed"] == 0 else None
-            kw = dict(color=colors.get(r["learner"], "k"), marker="o", ms=3, alpha=0.8, label=label)
+            kw = dict(color=colors[r["learner"]], marker="o", ms=3, alpha=0.8, label=label)
             axes[0, j].plot(steps, succ, **kw)
             if both:  # the other action mode, dashed (ours xi = 0, SAC sampled)
                 other = [c.get("other_success_rate", float("nan")) for c in r["curve"]]
@@ -265,6 +287,9 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--both-modes", action="store_true",
                     help="also evaluate each learner in its other action mode (ours xi = 0, SAC sampled)")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VAL;KEY=VAL",
+                    help="define another of our learners by its --set overrides (repeatable), then name it in "
+                    "--learners; e.g. --variant 'sql-a1:alpha=1.0' --variant 'sql-utd2:updates_per_step=2'")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="manipulation")
@@ -275,9 +300,23 @@ def main() -> None:
         merge(args.merge.split(","), args.name)
         return
 
-    unknown = [x for x in args.learners.split(",") if x not in LEARNERS]
+    try:
+        extra = parse_variants(args.variant)
+    except ValueError as e:
+        ap.error(str(e))
+    known = (*LEARNERS, *extra)
+    unknown = [x for x in args.learners.split(",") if x not in known]
     if unknown:
-        ap.error(f"unknown learner(s) {', '.join(unknown)}; known: {', '.join(LEARNERS)}")
+        ap.error(f"unknown learner(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    from composable_sql.algos import prepare
+    from composable_sql.errors import CsqlError
+
+    for name, sets in extra.items():  # a bad --set fails here, not in a worker after other runs started
+        for task in args.tasks.split(","):
+            try:
+                prepare(task, "sql", overrides=sets)
+            except CsqlError as e:
+                ap.error(f"--variant {name}: {e}")
     budgets = [int(b) for b in args.budgets.split(",") if b]
     mw_budgets = [int(b) for b in args.mw_budgets.split(",") if b]
     jobs = []
@@ -285,7 +324,9 @@ def main() -> None:
         points = budget_points(task, mw_budgets if task.startswith("mw/") and not budgets else budgets)
         for learner in args.learners.split(","):
             for seed in range(args.seeds):
-                jobs.append((learner, task, seed, points, args.eval_episodes, args.threads, args.both_modes))
+                overrides = extra.get(learner, SQL_VARIANTS.get(learner))
+                jobs.append((learner, task, seed, points, args.eval_episodes, args.threads, args.both_modes,
+                             overrides))
     # task by task, seed by seed, both learners side by side: an interrupted run still has pairs
     jobs.sort(key=lambda j: (args.tasks.split(",").index(j[1]), j[2]))
     t0 = time.perf_counter()

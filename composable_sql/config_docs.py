@@ -69,7 +69,8 @@ def _check(ok: bool, key: str, value, want: str) -> None:
 
 POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
                  "eval_episodes", "fourier")
-NONNEGATIVE_INTS = ("warmup_steps", "learning_starts", "eval_every", "checkpoint_every", "state_sample", "seed")
+NONNEGATIVE_INTS = ("alpha_anneal_steps", "warmup_steps", "learning_starts", "eval_every", "checkpoint_every",
+                    "state_sample", "seed")
 POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
@@ -103,3 +104,5 @@ def validate_config(cfg) -> None:
             _check(0 <= value <= 1, key, value, "in [0, 1]")
         elif key == "grad_clip":
             _check(value >= 0, key, value, ">= 0 (0: no clipping)")
+        elif key == "alpha_final":
+            _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")

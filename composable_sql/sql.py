@@ -19,7 +19,7 @@ from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_value_importance
 from composable_sql.svgd import energy_sampler_loss
-from composable_sql.temperature import FixedAlpha
+from composable_sql.temperature import FixedAlpha, LogLinearAlpha
 
 
 @dataclass
@@ -60,6 +60,10 @@ class SQLConfig:
     """Clip Q and sampler gradient norms to this value (0 = no clipping)."""
     twin_q: bool = False
     """Clipped double Q (TD3/SAC): a second Q net; the TD target uses min(Q1', Q2') per action. The policy keeps Q1."""
+    alpha_final: float = 0.0
+    """0: alpha stays fixed. > 0: alpha anneals log-linearly from alpha to this over alpha_anneal_steps updates."""
+    alpha_anneal_steps: int = 0
+    """Gradient steps of the alpha anneal (with alpha_final > 0): alpha(t) = exp(log a + min(t/K, 1) log(a_f/a))."""
 
 
 class SoftQLearner:
@@ -94,7 +98,10 @@ class SoftQLearner:
         self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
         self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
-        self.alpha_schedule = FixedAlpha(cfg.alpha)
+        # alpha(t): fixed, or log-linear from alpha to alpha_final (temperature.LogLinearAlpha); fine-tuning
+        # replaces this schedule with its own
+        self.alpha_schedule = (LogLinearAlpha(cfg.alpha, cfg.alpha_final, cfg.alpha_anneal_steps)
+                               if cfg.alpha_final > 0 else FixedAlpha(cfg.alpha))
         self.updates = 0
 
     @property

@@ -8,7 +8,9 @@ frame's 18 values, goal xyz; shared by all tasks, so one policy's spaces fit eve
 actions are 4-d in [-1, 1]. ``info['success']`` is Meta-World's own flag. Episodes end by
 truncation at 500 steps (Meta-World's ``max_path_length``): never terminated.
 
-Defaults: alpha 0.1 (0.01 learned less on reach-v3 in a 20k-step check), Polyak targets; lightly tuned on reach-v3 only.
+Defaults: alpha 0.3, Polyak targets; lightly tuned on reach-v3 only. Alpha 0.3 against the earlier 0.1 (3 seeds,
+``bench/manipulation --name manipulation_mw_alpha``): success 0.13 / 0.38 / 0.67 vs 0.07 / 0.22 / 0.33 at
+10k / 20k / 30k steps; 1.0 and 3.0 (2-seed screen) and 0.01 (one 20k-step check) learned less.
 """
 
 from __future__ import annotations
@@ -89,7 +91,7 @@ def _resolve(name: str) -> TaskSpec | None:
         factory=partial(MetaWorldEnv, env_name),
         horizon=HORIZON,
         description=f"Meta-World {env_name} (Sawyer, 39-d obs, goal by reset seed)",
-        default_alpha=0.1,
+        default_alpha=0.3,  # see the module docstring
         default_steps=50_000,
         reward_terms=("reward",),
         # Polyak targets: on reach-v3 (seed 0, 20k steps) eval return 2414 vs 1895 with hard copies every 1000

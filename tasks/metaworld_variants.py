@@ -160,5 +160,6 @@ register_task(TaskSpec(
 register_task(TaskSpec(
     name="mw-reach-left", factory=lambda **kw: MetaWorldVariantEnv("reach-left", **kw),
     description="Meta-World reach with the goal on the left (x in [-0.3, -0.1]), 39-d obs",
-    default_alpha=0.1, reward_terms=("reward",), metrics=reach_metrics, **_MW,
+    # reach-v3's reward on a left goal: reach-v3's alpha (0.3, metaworld_tasks.py)
+    default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics, **_MW,
 ))

@@ -101,3 +101,28 @@ def test_manipulation_both_modes_adds_the_other_action_mode_to_every_point(monke
     table = bm.summary([row])["multigoal"]["tiny"]
     assert table["other_mode"] == "deterministic" and len(table["other_success_mean"]) == 2
     assert "other_mode" not in bm.summary([plain])["multigoal"]["tiny"]
+
+
+def test_manipulation_variants_parse_and_bad_specs_are_refused():
+    import bench.manipulation as bm
+
+    got = bm.parse_variants(["sql-a1:alpha=1.0", "sql-an: alpha=1.0; alpha_final=0.1 ;"])
+    assert got == {"sql-a1": ["alpha=1.0"], "sql-an": ["alpha=1.0", "alpha_final=0.1"]}
+    for bad in ["sql-a1", "sql-a1:", "sql-a1:alpha", ":alpha=1", "sql:alpha=1", "a,b:alpha=1"]:
+        with pytest.raises(ValueError, match="--variant"):
+            bm.parse_variants([bad])
+    with pytest.raises(ValueError, match="taken"):
+        bm.parse_variants(["x:alpha=1", "x:alpha=2"])
+
+
+def test_manipulation_a_bad_variant_setting_stops_before_any_run(monkeypatch, capsys):
+    import sys
+
+    import bench.manipulation as bm
+
+    monkeypatch.setattr(sys, "argv", ["manipulation.py", "--tasks", "multigoal", "--variant", "x:alpha=-1",
+                                      "--learners", "x", "--name", "never_written"])
+    with pytest.raises(SystemExit) as e:
+        bm.main()
+    assert e.value.code == 2 and "--variant x: alpha must be > 0" in capsys.readouterr().err
+    assert not (bm.RESULTS / "never_written.partial.jsonl").exists()

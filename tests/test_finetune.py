@@ -316,10 +316,13 @@ def _corrupt_entry(root: Path) -> str:
         (lambda r, t: "no-such-entry", "point-reach-up", [], "no entry named 'no-such-entry'"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "hidden=8,8"], "cannot be resized"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--alpha-final", "0"], "--alpha-final must be"),
+        (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_final=0.5"],
+         "--set alpha_final: use --alpha-start / --alpha-final / --anneal-steps"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--noise-samples", "4", "--noise-samples-final", "9"],
          "--noise-samples-final must be in [1, --noise-samples=4]"),
     ],
-    ids=["other-spaces", "discrete-task", "corrupt-pt", "corrupt-entry", "unknown", "hidden", "alpha", "bank"],
+    ids=["other-spaces", "discrete-task", "corrupt-pt", "corrupt-entry", "unknown", "hidden", "alpha", "set-anneal",
+         "bank"],
 )
 def test_cli_refuses_bad_inits_in_one_line_and_writes_nothing(reg, tmp_path, make_init, task, extra, message):
     init = make_init(reg, tmp_path)

@@ -122,3 +122,28 @@ def test_twin_q_target_is_the_soft_value_of_the_min_of_the_two_target_nets():
     learner.update({**b, "obs": torch.randn(2, 2), "act": torch.rand(2, 2) * 2 - 1})
     assert not torch.equal(params(learner.q2), q2_before)
     assert torch.equal(params(learner.q2_target), t2_before)
+
+
+def test_alpha_anneal_from_scratch_follows_log_linear_and_fixed_is_the_default():
+    from composable_sql.config_docs import validate_config
+    from composable_sql.errors import CsqlError
+    from composable_sql.temperature import LogLinearAlpha
+
+    fixed = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5), "cpu", 0)
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=1.0, alpha_final=0.01, alpha_anneal_steps=4), "cpu", 0)
+    want = LogLinearAlpha(1.0, 0.01, 4)
+    assert learner.policy.alpha == 1.0
+    alphas_seen = []
+    td = learner.td_target
+    learner.td_target = lambda b: (alphas_seen.append(learner.alpha), td(b))[1]
+    for t in range(6):
+        learner.update(batch_of())
+        fixed.update(batch_of())
+        assert learner.policy.alpha == pytest.approx(want(t + 1), rel=1e-12)  # what acting and saving see
+    assert alphas_seen == pytest.approx([want(t) for t in range(6)], rel=1e-12)  # the TD target's alpha(t)
+    assert alphas_seen[2] == pytest.approx(0.1) and learner.policy.alpha == 0.01
+    assert fixed.policy.alpha == 0.5
+    with pytest.raises(CsqlError, match="alpha_final=-0.1"):
+        validate_config(tiny_sql_config(alpha_final=-0.1))
+    with pytest.raises(CsqlError, match="alpha_anneal_steps=-1"):
+        validate_config(tiny_sql_config(alpha_anneal_steps=-1))
