@@ -64,7 +64,9 @@ def test_renyi_half_identity_equals_direct_formula(seed: int, n_actions: int, al
     q1, q2 = scale * rng.normal(size=(2, 5, n_actions)) + rng.normal(size=(2, 5, 1)) * 100.0  # offsets cancel
     d = renyi_half_discrete(q1, q2, alpha)
     direct = renyi_half_direct(energy_policy(q1, alpha), energy_policy(q2, alpha))
-    finite = np.isfinite(direct)  # sqrt(p q) may underflow for huge Q / alpha; the identity stays finite
+    # sqrt(p q) may underflow for huge Q / alpha; the identity stays finite. Past D = 700 the largest term's
+    # p_i q_i = e^-D can hold a subnormal p_i (< e^-708), which keeps only a few digits: compare below that
+    finite = np.isfinite(direct) & (direct < 700.0)
     np.testing.assert_allclose(d[finite], direct[finite], rtol=1e-6, atol=1e-9)
     assert np.all(d >= -1e-9)
 
