@@ -106,3 +106,9 @@ def validate_config(cfg) -> None:
             _check(value >= 0, key, value, ">= 0 (0: no clipping)")
         elif key == "alpha_final":
             _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
+    # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
+    final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
+    if final > 0 and steps < 1:
+        raise CsqlError(f"config alpha_final={final!r} needs alpha_anneal_steps >= 1 (got {steps!r})")
+    if steps > 0 and not final > 0:
+        raise CsqlError(f"config alpha_anneal_steps={steps!r} needs alpha_final > 0 (0: alpha stays fixed)")

@@ -321,8 +321,9 @@ def plan_finetune(
     keys = {o.split("=", 1)[0].strip().replace("-", "_") for o in overrides or []}
     if "hidden" in keys:
         raise CsqlError("--set hidden: the networks come from the init and cannot be resized when fine-tuning")
-    for key in sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps"}):  # fine-tuning owns the schedule
-        raise CsqlError(f"--set {key}: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
+    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps"})  # fine-tuning owns the alpha schedule
+    if owned:
+        raise CsqlError(f"--set {owned[0]}: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
     if steps is not None and steps <= 0:
         raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
     # the numbers first (cheap), then the init: nothing is loaded for a bad --alpha-final

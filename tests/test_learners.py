@@ -147,3 +147,8 @@ def test_alpha_anneal_from_scratch_follows_log_linear_and_fixed_is_the_default()
         validate_config(tiny_sql_config(alpha_final=-0.1))
     with pytest.raises(CsqlError, match="alpha_anneal_steps=-1"):
         validate_config(tiny_sql_config(alpha_anneal_steps=-1))
+    with pytest.raises(CsqlError, match="alpha_final=0.1 needs alpha_anneal_steps >= 1"):
+        validate_config(tiny_sql_config(alpha_final=0.1))
+    with pytest.raises(CsqlError, match="alpha_anneal_steps=5 needs alpha_final > 0"):
+        validate_config(tiny_sql_config(alpha_anneal_steps=5))
+    validate_config(tiny_sql_config(alpha_final=0.1, alpha_anneal_steps=5))
