@@ -3,10 +3,10 @@
 For each task, seed and learner: train from scratch and evaluate ``--eval-episodes``
 episodes (new reset seeds, the same for both learners) at every budget point; record
 success rate, mean return and the training wall time (evaluation excluded) at each point.
-Ours is `csql train`'s learner with the task's defaults, or a named variant of it (``SQL_VARIANTS``,
-picked by ``--learners``); its stochastic policy is what is evaluated. The peer is Stable-Baselines3
-SAC with its defaults (2x256, batch 256, automatic entropy, learning_starts 100),
-evaluated deterministically as SB3's `evaluate_policy` does.
+Ours is `csql train`'s learner with the task's defaults, or a named variant of it (``SQL_VARIANTS``, or
+one defined with ``--variant NAME:KEY=VAL;...``, picked by ``--learners``); its stochastic policy is what
+is evaluated. The peer is Stable-Baselines3 SAC with its defaults (2x256, batch 256, automatic entropy,
+learning_starts 100), evaluated deterministically as SB3's `evaluate_policy` does.
 Both count an episode a success if ``info['success']`` was true at any step. ``--both-modes`` also evaluates
 each in its other action mode (ours with xi = 0, SAC sampled), on the same episode seeds, as ``other_*`` fields.
 
@@ -27,6 +27,7 @@ manipulation.png (success and return vs env steps and vs wall time, one column p
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -221,7 +222,7 @@ def plot(runs: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(3, len(tasks), figsize=(4.2 * len(tasks), 10), squeeze=False)
     colors = {"sql": "tab:blue", "sql-h256": "tab:green", "sql-sp": "tab:brown", "sql-twin": "tab:red",
               "sql-twin-sp": "tab:purple", "sb3_sac": "tab:orange"}
-    spare = iter(["tab:cyan", "tab:olive", "tab:pink", "tab:gray", "k", "gold", "navy", "lime"] * 4)
+    spare = itertools.cycle(["tab:cyan", "tab:olive", "tab:pink", "tab:gray", "k", "gold", "navy", "lime"])
     for learner in dict.fromkeys(r["learner"] for r in runs):  # --variant learners: the next spare colour
         colors.setdefault(learner, next(spare))
     both = any("other_success_rate" in c for r in runs for c in r["curve"])
