@@ -68,9 +68,9 @@ def _check(ok: bool, key: str, value, want: str) -> None:
 
 
 POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
-                 "eval_episodes", "fourier")
-NONNEGATIVE_INTS = ("alpha_anneal_steps", "warmup_steps", "learning_starts", "eval_every", "checkpoint_every",
-                    "state_sample", "seed")
+                 "eval_episodes", "fourier", "n_step")
+NONNEGATIVE_INTS = ("alpha_anneal_steps", "n_step_decay_steps", "warmup_steps", "learning_starts", "eval_every",
+                    "checkpoint_every", "state_sample", "seed")
 POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
@@ -106,6 +106,8 @@ def validate_config(cfg) -> None:
             _check(value >= 0, key, value, ">= 0 (0: no clipping)")
         elif key == "alpha_final":
             _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
+    if getattr(cfg, "n_step_decay_steps", 0) > 0 and cfg.n_step < 2:
+        raise CsqlError(f"config n_step_decay_steps={cfg.n_step_decay_steps!r} needs n_step >= 2 (got {cfg.n_step!r})")
     # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
     final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
     if final > 0 and steps < 1:

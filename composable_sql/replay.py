@@ -44,10 +44,40 @@ class ReplayBuffer:
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, batch: int, rng: np.random.Generator, device: torch.device) -> dict[str, Tensor]:
-        """A uniform minibatch as float tensors on ``device`` (indices from ``rng``)."""
+    def sample(
+        self, batch: int, rng: np.random.Generator, device: torch.device, n_step: int = 1, gamma: float = 1.0
+    ) -> dict[str, Tensor]:
+        """A uniform minibatch as float tensors on ``device`` (indices from ``rng``).
+
+        ``n_step > 1``: each sampled transition t carries the n-step return instead (see ``n_step_window``):
+        ``rew`` = sum_{k<m} gamma^k r_{t+k}, ``next_obs`` / ``terminated`` those of transition t+m-1, and
+        ``discount`` = gamma^m, m <= n the steps up to the episode's end or the newest stored transition.
+        """
         idx = rng.integers(0, self.size, size=batch)
-        return {f: torch.as_tensor(getattr(self, f)[idx], device=device) for f in self.FIELDS}
+        if n_step == 1:
+            return {f: torch.as_tensor(getattr(self, f)[idx], device=device) for f in self.FIELDS}
+        rew, last, m = self.n_step_window(idx, n_step, gamma)
+        out = {f: getattr(self, f)[idx] for f in ("obs", "act", "truncated")}
+        out |= {"rew": rew, "next_obs": self.next_obs[last], "terminated": self.terminated[last],
+                "discount": np.power(gamma, m).astype(np.float32)}
+        return {f: torch.as_tensor(v, device=device) for f, v in out.items()}
+
+    def n_step_window(self, idx: np.ndarray, n: int, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For start indices idx [B]: (sum_{k<m} gamma^k r_{idx+k} [B], last index idx+m-1 [B], m [B]).
+
+        The window takes step k while k < n, the transition idx+k is stored (at most the newest, ptr - 1,
+        ring order), and no earlier step of the window ended its episode (terminated or truncated): an
+        episode's end is always the window's last step, so it never reaches into the next episode.
+        """
+        k = np.arange(n)
+        ring = (idx[:, None] + k) % self.capacity  # [B, n] buffer indices of steps idx+k
+        stored = k <= ((self.ptr - 1 - idx) % self.capacity)[:, None]  # idx+k is not past the newest
+        done = np.maximum(self.terminated[ring], self.truncated[ring]) > 0
+        ended_before = np.cumsum(done, axis=1) - done > 0  # an earlier step of the window ended the episode
+        take = stored & ~ended_before  # a prefix of the window (both conditions only turn off)
+        m = take.sum(axis=1)  # >= 1: step 0 is always stored and never preceded
+        rew = (np.where(take, self.rew[ring], 0.0) * gamma ** k).sum(axis=1).astype(np.float32)
+        return rew, (idx + m - 1) % self.capacity, m
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to n distinct stored states, for the policy's bounded replay-state sample."""

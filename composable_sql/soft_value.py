@@ -89,9 +89,9 @@ def sampler_proposal(
 
 
 def soft_bellman_target(
-    reward: Tensor, terminated: Tensor, next_value: Tensor, gamma: float
+    reward: Tensor, terminated: Tensor, next_value: Tensor, gamma: float | Tensor
 ) -> Tensor:
-    """y = r + gamma * (1 - terminated) * V(s').
+    """y = r + gamma * (1 - terminated) * V(s') (``gamma`` a float, or [B] per-row gamma^m for n-step).
 
     Truncation by a time limit is not termination: only ``terminated`` stops the
     bootstrap. All tensors [B]; reward units.

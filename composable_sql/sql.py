@@ -64,6 +64,18 @@ class SQLConfig:
     """0: alpha stays fixed. > 0: alpha anneals log-linearly from alpha to this over alpha_anneal_steps updates."""
     alpha_anneal_steps: int = 0
     """Gradient steps of the alpha anneal (with alpha_final > 0): alpha(t) = exp(log a + min(t/K, 1) log(a_f/a))."""
+    n_step: int = 1
+    """n-step TD targets: y = sum_{k<n} gamma^k r_{t+k} + gamma^n V(s_{t+n}), cut at an episode's end.
+    Uncorrected: the actions after t are the replayed ones, and their entropy terms are left out."""
+    n_step_decay_steps: int = 0
+    """0: n stays n_step. > 0: n falls linearly from n_step to 1 over this many gradient steps (rounded)."""
+
+
+def n_step_at(n: int, decay_steps: int, t: int) -> int:
+    """n(t) = round(n - (n - 1) min(t / K, 1)) for K = decay_steps > 0 (n at t = 0, 1 from t = K); n for K = 0."""
+    if decay_steps <= 0:
+        return n
+    return max(1, round(n - (n - 1) * min(t / decay_steps, 1.0)))
 
 
 class SoftQLearner:
@@ -108,12 +120,25 @@ class SoftQLearner:
     def alpha(self) -> float:
         return self.policy.alpha
 
+    @property
+    def n_step(self) -> int:
+        """Steps of the next update's TD target (the training loop samples n-step windows from the replay)."""
+        return n_step_at(self.cfg.n_step, self.cfg.n_step_decay_steps, self.updates)
+
+    @property
+    def gamma(self) -> float:
+        return self.cfg.gamma
+
     def act(self, obs, deterministic: bool = False):
         return self.policy.act(obs, self.act_gen, deterministic)
 
     # -- Q step ---------------------------------------------------------------
     def td_target(self, batch: dict[str, Tensor]) -> Tensor:
-        """y = r + gamma (1 - term) V_target(s'), V by importance sampling over M actions."""
+        """y = r + gamma (1 - term) V_target(s'), V by importance sampling over M actions.
+
+        An n-step batch (``discount`` = gamma^m per row, ``rew`` the m-step return, ``next_obs`` s_{t+m})
+        gives y = R_t^(m) + gamma^m (1 - term) V_target(s_{t+m}).
+        """
         cfg, pol = self.cfg, self.policy
         with torch.no_grad():
             acts, log_q = propose_actions(
@@ -123,7 +148,7 @@ class SoftQLearner:
             if self.q2 is not None:  # clipped double Q: min over the two target nets, per action
                 q_next = torch.minimum(q_next, self.q2_target(batch["next_obs"], acts))
             v_next = soft_value_importance(q_next, self.alpha, log_q)  # [B]
-            return soft_bellman_target(batch["rew"], batch["terminated"], v_next, cfg.gamma)
+            return soft_bellman_target(batch["rew"], batch["terminated"], v_next, batch.get("discount", cfg.gamma))
 
     def q_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """0.5 (Q(s, a) - y)^2, mean over the batch (summed over Q1 and Q2 with twin_q). Returns (loss, Q1(s, a))."""

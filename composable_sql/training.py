@@ -88,6 +88,8 @@ def train(
     replay = ReplayBuffer(obs_dim, act_dim, replay_size, discrete)  # np.zeros: pages on touch
     rng = np.random.default_rng(cfg.seed)  # warm-up actions and replay sampling
     device = getattr(learner, "device", torch.device("cpu"))
+    # n-step TD targets (a learner that has them; n may change with its update count): n-step windows
+    gamma = float(getattr(learner, "gamma", 1.0))
 
     result = TrainResult()
     t, episode, ep_ret, ep_len, ep_actions = 0, 0, 0.0, 0, []
@@ -148,7 +150,7 @@ def train(
         # 3. learn: one (or updates_per_step) gradient step(s) per env step
         if len(replay) >= cfg.learning_starts:
             for _ in range(cfg.updates_per_step):
-                learner.update(replay.sample(batch_size, rng, device))
+                learner.update(replay.sample(batch_size, rng, device, int(getattr(learner, "n_step", 1)), gamma))
         # 4. evaluate on a separate env with its own seeds
         if (cfg.eval_every and t % cfg.eval_every == 0) or t == cfg.steps:
             e0 = time.perf_counter()

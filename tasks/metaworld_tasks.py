@@ -11,6 +11,11 @@ truncation at 500 steps (Meta-World's ``max_path_length``): never terminated.
 Defaults: alpha 0.3, Polyak targets; lightly tuned on reach-v3 only. Alpha 0.3 against the earlier 0.1 (3 seeds,
 ``bench/manipulation --name manipulation_mw_alpha``): success 0.13 / 0.38 / 0.67 vs 0.07 / 0.22 / 0.33 at
 10k / 20k / 30k steps; 1.0 and 3.0 (2-seed screen) and 0.01 (one 20k-step check) learned less.
+n-step TD targets on top (3 seeds; ``--name manipulation_mw_nstep``, ``manipulation_mw_n5_50k``,
+``manipulation_mw_ndecay``), success at 10k / 20k / 30k / 40k / 50k steps: 1-step 0.13 / 0.38 / 0.67 / 0.70 /
+0.85; 5-step 0.35 / 0.42 / 0.67 / 0.65 / 0.63 (faster early, lower late); 5-step with n falling to 1 over
+30k updates (the default) 0.33 / 0.48 / 0.62 / 0.78 / 0.73; SB3 SAC 0.27 / 0.58 / 0.53 / 0.78 / 0.68.
+3 and 10 steps learned less. The ``mw-*`` variants (``metaworld_variants``) keep 1-step targets.
 """
 
 from __future__ import annotations
@@ -95,7 +100,9 @@ def _resolve(name: str) -> TaskSpec | None:
         default_steps=50_000,
         reward_terms=("reward",),
         # Polyak targets: on reach-v3 (seed 0, 20k steps) eval return 2414 vs 1895 with hard copies every 1000
-        learner_overrides={"target_tau": 0.005, "target_update_interval": 1},
+        # 5-step TD targets, n down to 1 over the first 30k updates: see the module docstring
+        learner_overrides={"target_tau": 0.005, "target_update_interval": 1, "n_step": 5,
+                           "n_step_decay_steps": 30_000},
         train_overrides={"eval_every": 10_000, "eval_episodes": 10},
     )
 

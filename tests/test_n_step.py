@@ -1,0 +1,122 @@
+"""n-step TD targets: the replay's windows against a brute-force walk, and the learner's target."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from composable_sql.algos import train_on_task
+from composable_sql.config_docs import apply_overrides, validate_config
+from composable_sql.errors import CsqlError
+from composable_sql.replay import ReplayBuffer
+from composable_sql.sql import SoftQLearner
+from tests.helpers import TINY_SQL, tiny_sql_config
+
+
+def brute_force(log: list[tuple], start: int, n: int, gamma: float) -> tuple[float, int, int]:
+    """Walk the time-ordered transitions from ``start``: (m-step return, index of the last one, m)."""
+    ret, k = 0.0, 0
+    while k < n and start + k < len(log):
+        rew, term, trunc = log[start + k]
+        ret += gamma ** k * rew
+        k += 1
+        if term or trunc:
+            break
+    return ret, start + k - 1, k
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.integers(1, 30),
+    capacity=st.integers(1, 12),
+    n=st.integers(1, 6),
+    ends=st.lists(st.sampled_from(["", "term", "trunc"]), min_size=30, max_size=30),
+)
+def test_window_matches_a_brute_force_walk_through_the_ring(steps, capacity, n, ends):
+    gamma = 0.9
+    buf = ReplayBuffer(1, 1, capacity)
+    log = []
+    for i in range(steps):
+        term, trunc = ends[i] == "term", ends[i] == "trunc"
+        buf.add([i], [0.0], float(i + 1), [i + 1], term, trunc)
+        log.append((float(i + 1), term, trunc))
+    oldest = steps - len(buf)  # time index of the oldest stored transition
+    slots = np.array([(oldest + j) % capacity for j in range(len(buf))])
+    rew, last, m = buf.n_step_window(slots, n, gamma)
+    for j in range(len(slots)):
+        ret, last_t, k = brute_force(log, oldest + j, n, gamma)
+        assert m[j] == k
+        assert rew[j] == pytest.approx(ret, rel=1e-6)
+        assert last[j] == last_t % capacity
+        assert buf.next_obs[last[j], 0] == last_t + 1  # s_{t+m}: the next state of the window's last step
+
+
+def test_sample_one_step_is_unchanged_and_n_step_carries_the_discount():
+    buf = ReplayBuffer(1, 1, 16)
+    for i in range(10):
+        buf.add([i], [0.0], 1.0, [i + 1], False, i == 4)  # an episode ends (time limit) at i = 4
+    one = buf.sample(8, np.random.default_rng(0), torch.device("cpu"))
+    assert "discount" not in one  # 1-step batches are exactly the old ones
+    b = buf.sample(64, np.random.default_rng(0), torch.device("cpu"), n_step=3, gamma=0.5)
+    start = b["obs"][:, 0].long()
+    m = torch.log(b["discount"]) / np.log(0.5)
+    assert torch.allclose(b["next_obs"][:, 0], start + m)  # the window ends at s_{t+m}
+    assert torch.allclose(b["rew"], (1 - 0.5 ** m) / (1 - 0.5))  # sum_{k<m} 0.5^k
+    assert bool((m[start == 3] == 2).all()) and bool((m[start == 8] == 2).all())  # cut at i = 4 / the newest
+    assert bool((m[start <= 2] == 3).all())
+    idx = np.random.default_rng(0).integers(0, 10, 64)  # the same draw as 1-step sampling: same rng use
+    np.testing.assert_array_equal(b["obs"].numpy(), buf.obs[idx])
+
+
+def test_learner_target_uses_gamma_to_the_window_length():
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=0.9, n_step=3), "cpu", 0)
+    assert learner.n_step == 3
+    b = {"obs": torch.zeros(2, 2), "act": torch.zeros(2, 2), "rew": torch.tensor([2.0, 2.0]),
+         "next_obs": torch.ones(2, 2), "terminated": torch.zeros(2), "truncated": torch.zeros(2)}
+    learner.gen.manual_seed(5)
+    y1 = learner.td_target(b)  # 1-step rows: y = r + 0.9 V
+    learner.gen.manual_seed(5)
+    y3 = learner.td_target({**b, "discount": torch.tensor([0.9, 0.9 ** 3])})
+    v = (y1 - 2.0) / 0.9
+    assert y3[0].item() == pytest.approx(y1[0].item())
+    assert y3[1].item() == pytest.approx(2.0 + 0.9 ** 3 * v[1].item(), rel=1e-5)
+    learner.gen.manual_seed(5)
+    assert learner.td_target({**b, "discount": torch.tensor([0.9, 0.729]), "terminated": torch.ones(2)}).tolist() \
+        == pytest.approx([2.0, 2.0])  # a terminated window does not bootstrap
+
+
+def test_n_step_must_be_positive():
+    with pytest.raises(CsqlError, match="n_step=0: must be >= 1"):
+        validate_config(apply_overrides(tiny_sql_config(), strings=["n_step=0"]))
+
+
+def test_n_step_training_runs_and_differs_from_one_step():
+    loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
+    a = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=TINY_SQL, train_overrides=loop)
+    b = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"], train_overrides=loop)
+    pa = torch.cat([p.detach().flatten() for p in a.policy.parameters()])
+    pb = torch.cat([p.detach().flatten() for p in b.policy.parameters()])
+    assert torch.isfinite(pb).all() and not torch.equal(pa, pb)
+
+
+def test_metaworld_tasks_default_to_5_step_targets_and_other_learners_ignore_it():
+    pytest.importorskip("metaworld")
+    from composable_sql.algos import prepare
+
+    cfg = prepare("mw/reach-v3", "sql", steps=10)[2]
+    assert (cfg.n_step, cfg.n_step_decay_steps) == (5, 30_000)
+    assert not hasattr(prepare("mw/reach-v3", "ddpg", steps=10)[2], "n_step")  # DDPG has 1-step targets only
+    assert prepare("multigoal", "sql", steps=10)[2].n_step == 1
+
+
+def test_n_step_decays_linearly_to_one_and_the_learner_follows_it():
+    from composable_sql.sql import n_step_at
+
+    assert [n_step_at(5, 100, t) for t in (0, 12, 13, 50, 99, 100, 10_000)] == [5, 5, 4, 3, 1, 1, 1]
+    assert n_step_at(5, 0, 10_000) == 5  # no decay
+    learner = SoftQLearner(2, 2, tiny_sql_config(n_step=5, n_step_decay_steps=100), "cpu", 0)
+    learner.updates = 50
+    assert learner.n_step == 3
+    with pytest.raises(CsqlError, match="n_step_decay_steps=10 needs n_step >= 2"):
+        validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_decay_steps=10"]))
