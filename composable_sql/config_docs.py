@@ -106,8 +106,6 @@ def validate_config(cfg) -> None:
             _check(value >= 0, key, value, ">= 0 (0: no clipping)")
         elif key == "alpha_final":
             _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
-    if getattr(cfg, "n_step_decay_steps", 0) > 0 and cfg.n_step < 2:
-        raise CsqlError(f"config n_step_decay_steps={cfg.n_step_decay_steps!r} needs n_step >= 2 (got {cfg.n_step!r})")
     # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
     final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
     if final > 0 and steps < 1:

@@ -118,5 +118,6 @@ def test_n_step_decays_linearly_to_one_and_the_learner_follows_it():
     learner = SoftQLearner(2, 2, tiny_sql_config(n_step=5, n_step_decay_steps=100), "cpu", 0)
     learner.updates = 50
     assert learner.n_step == 3
-    with pytest.raises(CsqlError, match="n_step_decay_steps=10 needs n_step >= 2"):
-        validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_decay_steps=10"]))
+    assert n_step_at(1, 100, 0) == 1  # a decay on 1-step targets does nothing (so --set n_step=1 alone works)
+    with pytest.raises(CsqlError, match="n_step_decay_steps=-1: must be >= 0"):
+        validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_decay_steps=-1"]))
