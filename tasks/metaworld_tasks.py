@@ -15,7 +15,7 @@ n-step TD targets on top (3 seeds; ``--name manipulation_mw_nstep``, ``manipulat
 ``manipulation_mw_ndecay``), success at 10k / 20k / 30k / 40k / 50k steps: 1-step 0.13 / 0.38 / 0.67 / 0.70 /
 0.85; 5-step 0.35 / 0.42 / 0.67 / 0.65 / 0.63 (faster early, lower late); 5-step with n falling to 1 over
 30k updates (the default) 0.33 / 0.48 / 0.62 / 0.78 / 0.73; SB3 SAC 0.27 / 0.58 / 0.53 / 0.78 / 0.68.
-3 and 10 steps learned less. The ``mw-*`` variants (``metaworld_variants``) keep 1-step targets.
+3 and 10 steps learned less than 5. The ``mw-*`` variants (``metaworld_variants``) keep 1-step targets.
 """
 
 from __future__ import annotations
