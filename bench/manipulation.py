@@ -227,12 +227,14 @@ def plot(runs: list[dict], path: Path) -> None:
         colors.setdefault(learner, next(spare))
     both = any("other_success_rate" in c for r in runs for c in r["curve"])
     for j, task in enumerate(tasks):
+        labelled: set[str] = set()
         for r in (r for r in runs if r["task"] == task):
             steps = [c["step"] for c in r["curve"]]
             wall = [c["train_wall_s"] for c in r["curve"]]
             succ = [c["success_rate"] for c in r["curve"]]
             ret = [c["mean_return"] for c in r["curve"]]
-            label = r["learner"] if r["seed"] == 0 else None
+            label = None if r["learner"] in labelled else r["learner"]  # one legend entry per learner
+            labelled.add(r["learner"])
             kw = dict(color=colors[r["learner"]], marker="o", ms=3, alpha=0.8, label=label)
             axes[0, j].plot(steps, succ, **kw)
             if both:  # the other action mode, dashed (ours xi = 0, SAC sampled)
@@ -259,17 +261,46 @@ def plot(runs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def parse_part(text: str) -> tuple[str, dict[str, str] | None]:
+    """``NAME`` (every row) or ``NAME:a+b=c`` (only learners a and b, b's rows relabelled c)."""
+    name, _, spec = text.partition(":")
+    if not spec:
+        return name, None
+    keep = {}
+    for item in spec.split("+"):
+        old, _, new = item.partition("=")
+        keep[old] = new or old
+    return name, keep
+
+
 def merge(names: list[str], name: str) -> None:
-    """One result file from several partial runs (e.g. the arm tasks and Meta-World run apart)."""
-    parts = []
-    for n in names:
+    """One result file from several runs (e.g. the arm tasks and Meta-World run apart, or more seeds).
+
+    A part ``NAME:a+b=c`` keeps only learners a and b of that run and relabels b as c (a learner's
+    name changes when its settings become the default). A (task, learner, seed) given twice is an error.
+    """
+    parts, rows_of = [], []
+    for text in names:
+        n, keep = parse_part(text)
         if n.endswith(".partial"):  # runs that finished before the benchmark was stopped
             rows = [json.loads(line) for line in (RESULTS / f"{n}.jsonl").read_text().splitlines() if line]
-            parts.append({"command": "(interrupted run; finished runs only)", "machine": machine(), "wall_s": None,
-                          "config": {"partial": True}, "runs": rows})
+            part = {"command": "(interrupted run; finished runs only)", "machine": machine(), "wall_s": None,
+                    "config": {"partial": True}, "runs": rows}
         else:
-            parts.append(json.loads((RESULTS / f"{n}.json").read_text()))
-    runs = [r for p in parts for r in p["runs"]]
+            part = json.loads((RESULTS / f"{n}.json").read_text())
+        rows = part["runs"]
+        if keep is not None:
+            rows = [{**r, "learner": keep[r["learner"]], "learner_in_source": r["learner"]}
+                    for r in rows if r["learner"] in keep]
+        parts.append(part)
+        rows_of.append(rows)
+    runs = [r for rows in rows_of for r in rows]
+    seen: set[tuple] = set()
+    for r in runs:
+        key = (r["task"], r["learner"], r["seed"])
+        if key in seen:
+            raise SystemExit(f"error: --merge has {key[1]} on {key[0]} seed {key[2]} twice")
+        seen.add(key)
     payload = {"benchmark": "manipulation", "command": command(), "merged_from": [
         {"name": n, "command": p["command"], "machine": p["machine"], "wall_s": p["wall_s"], "config": p["config"]}
         for n, p in zip(names, parts, strict=True)], "summary": summary(runs), "runs": runs}
@@ -283,6 +314,8 @@ def main() -> None:
     ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated task names")
     ap.add_argument("--learners", default="sql,sb3_sac", help=f"comma-separated, of {', '.join(LEARNERS)}")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seed-start", type=int, default=0,
+                    help="first seed (seeds seed-start .. seed-start + seeds - 1; merge with an earlier run's seeds)")
     ap.add_argument("--budgets", default="", help="comma-separated env-step budget points (default: per task)")
     ap.add_argument("--mw-budgets", default="10000,20000,30000", help="budget points for mw/ tasks")
     ap.add_argument("--eval-episodes", type=int, default=20)
@@ -294,9 +327,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="manipulation")
-    ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no training); "
+    ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no "
+                    "training); NAME:a+b=c keeps learners a, b of that run and relabels b as c; "
                     "NAME.partial.jsonl files (runs finished before an interruption) are accepted too")
     args = ap.parse_args()
+    if args.seeds < 1 or args.seed_start < 0:
+        ap.error("--seeds must be >= 1 and --seed-start >= 0")
     if args.merge:
         merge(args.merge.split(","), args.name)
         return
@@ -324,7 +360,7 @@ def main() -> None:
     for task in args.tasks.split(","):
         points = budget_points(task, mw_budgets if task.startswith("mw/") and not budgets else budgets)
         for learner in args.learners.split(","):
-            for seed in range(args.seeds):
+            for seed in range(args.seed_start, args.seed_start + args.seeds):
                 overrides = extra.get(learner, SQL_VARIANTS.get(learner))
                 jobs.append((learner, task, seed, points, args.eval_episodes, args.threads, args.both_modes,
                              overrides))

@@ -1,6 +1,6 @@
 """bench/swimmer: SQL vs DDPG on swimmer-finish, several seeds (issue 6; paper section 5.2).
 
-The swimmer earns |x speed| of its centre of mass in either direction, plus a one-off bonus
+The swimmer earns its centre of mass's speed away from x = 0 in either direction, plus a one-off bonus
 for crossing the finish line at x = +1.5 m (composable_sql.tasks.locomotion). For each
 seed and algo: train with the task's defaults at ``--steps`` env steps (SQL at ``--alpha``),
 evaluating every ``--eval-every`` steps; then roll the final policy out ``--final-episodes``
@@ -108,6 +108,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1, help="parallel processes (each gets threads)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--algos", default="sql,ddpg")
+    ap.add_argument("--name", default="swimmer", help="result name: bench/results/NAME.json and NAME.png")
     args = ap.parse_args()
     from composable_sql.tasks.locomotion import FINISH_BONUS, FINISH_X
 
@@ -135,14 +136,15 @@ def main() -> None:
         "machine": machine(),
         "config": {"task": TASK, "steps": args.steps, "eval_every": args.eval_every, "eval_episodes": 3,
                    "final_episodes": args.final_episodes, "sql_alpha": args.alpha, "jobs": args.jobs,
+                   "reward": "speed away from x = 0, (|x_t| - |x_{t-1}|) / dt (before: |v_x|, the 15k / 22k runs)",
                    "threads_per_job": args.threads, "finish_x": FINISH_X, "finish_bonus": FINISH_BONUS,
                    "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)"},
         "summary": summary,
         "runs": runs,
         "total_wall_s": round(time.perf_counter() - t0, 1),
     }
-    path = write_json("swimmer", payload)
-    plot(runs, RESULTS / "swimmer.png", FINISH_X)
+    path = write_json(args.name, payload)
+    plot(runs, RESULTS / f"{args.name}.png", FINISH_X)
     for algo, s in summary.items():
         print(f"{algo}: forward {s['forward_fraction']:.2f}, crossed {s['crossed_fraction']:.2f}, "
               f"displacement per seed {s['mean_final_x_displacement_per_seed']}")

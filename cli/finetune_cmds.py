@@ -52,20 +52,30 @@ def finetune(
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    checkpoint: Annotated[Path | None, typer.Option(help="Write a resumable checkpoint here.")] = None,
+    checkpoint_every: Annotated[int, typer.Option(help="Env steps between checkpoints (0: at the end).")] = 0,
+    resume: Annotated[Path | None, typer.Option(
+        help="Resume from this checkpoint (same init, task and flags; to --steps in total).")] = None,
+    record_every: Annotated[int, typer.Option(
+        help="Write a Rerun recording of one evaluation episode every K env steps (0: off).")] = 0,
 ):
     """Fine-tune a pretrained policy (soft, DDPG or composed) on a task, annealing alpha; save a `finetuned` entry."""
-    from composable_sql.cli.main import _print_metrics, _threads
+    from composable_sql.cli.main import _print_metrics, _recorder, _threads
     from composable_sql.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
     from composable_sql.progress import training_progress
     from composable_sql.registry import Registry, validate_name
 
     _threads(threads)
-    for name, val, low in (("eval-every", eval_every, 0), ("eval-episodes", eval_episodes, 1)):
+    for name, val, low in (("eval-every", eval_every, 0), ("eval-episodes", eval_episodes, 1),
+                           ("checkpoint-every", checkpoint_every, 0)):
         if val is not None and val < low:
             raise CsqlError(f"--{name} must be >= {low} (got {val})")
+    if resume is not None and not resume.is_file():
+        raise CsqlError(f"no checkpoint at {resume}")
     reg = Registry(registry)
     name = validate_name(entry_name) if entry_name else default_entry_name(task)
-    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes)) if v is not None}
+    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes),
+                              ("checkpoint_every", checkpoint_every)) if v is not None}
     plan = plan_finetune(init, task, steps, seed, alpha_start, alpha_final, anneal_steps, noise_samples,
                          noise_samples_final, set_, loop, device, reg)
     tcfg, sch = plan.tcfg, plan.schedule
@@ -76,11 +86,13 @@ def finetune(
         )
     for note in plan.init.notes:
         err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
+    on_eval = _recorder(record_every, task, plan.spec, name, tcfg)
+    run = {"checkpoint": checkpoint, "resume": resume, "on_eval": on_eval}
     if quiet:
-        out = run_finetune(plan)
+        out = run_finetune(plan, **run)
     else:
         with training_progress(tcfg.steps, f"finetune {task}") as bar:
-            out = run_finetune(plan, bar)
+            out = run_finetune(plan, bar, **run)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = finetuned_card(plan, out, command)
     entry = reg.save(name, out.policy, card, out.replay_states, out.replay_transitions)

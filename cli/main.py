@@ -69,12 +69,17 @@ def _threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def _load(path: Path, device: str = "cpu"):
-    """A policy folder, a .pt export, or a registry ref (name or name@v, default registry)."""
+REGISTRY_HELP = "Registry root for a name or name@v (default: $CSQL_REGISTRY, else the policies/ store)."
+
+
+def _load(path: Path, device: str = "cpu", registry: Path | None = None):
+    """A policy folder, a .pt export, or a registry ref (name or name@v, in ``registry`` or the default one)."""
     from composable_sql.algos import resolve_device
     from composable_sql.registry import load_any
 
-    return load_any(path, None, resolve_device(device))
+    if registry is not None and not registry.is_dir():
+        raise CsqlError(f"--registry {registry} is not a folder")
+    return load_any(path, registry, resolve_device(device))
 
 
 # --------------------------------------------------------------------------- train
@@ -266,6 +271,7 @@ def eval_cmd(
         help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    registry: Annotated[Path | None, typer.Option(help=REGISTRY_HELP)] = None,
 ):
     """Roll a saved policy out and print its metrics (a table, or JSON)."""
     from composable_sql.evaluation import rollout, summarize
@@ -277,7 +283,7 @@ def eval_cmd(
         raise CsqlError(f"--episodes must be positive (got {episodes})")
     _check_greedy_flag(greedy, deterministic)
     spec = get_task(task)
-    policy, card = _load(path, device)
+    policy, card = _load(path, device, registry)
     env = make_env(task)
     check_spaces(card, env)
     _check_greedy(policy, greedy)
@@ -299,6 +305,7 @@ def plot(
     output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write.")] = Path("plot.png"),
     seed: Annotated[int, typer.Option(help="Seed of the plotted rollouts.")] = 0,
     episodes: Annotated[int, typer.Option(help="Trajectories to draw.")] = 100,
+    registry: Annotated[Path | None, typer.Option(help=REGISTRY_HELP)] = None,
 ):
     """Draw a policy: multigoal trajectories + Q landscapes with sampler particles."""
     from composable_sql.spaces import check_spaces
@@ -310,7 +317,7 @@ def plot(
         raise CsqlError(f"-o must name a .png file (got {output})")
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
-    policy, card = _load(path)
+    policy, card = _load(path, registry=registry)
     env = make_env(task)
     check_spaces(card, env)
     if task == "multigoal":

@@ -46,6 +46,8 @@ def rollout(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing recording file.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
+    registry: Annotated[Path | None, typer.Option(
+        help="Registry root for a name or name@v (default: $CSQL_REGISTRY, else the policies/ store).")] = None,
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
     from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads
@@ -72,7 +74,7 @@ def rollout(
     if rrd is not None and rrd.is_dir():
         raise CsqlError(f"--rrd {rrd} is a folder; give a file name ending in .rrd")
     get_task(task)
-    policy, card = _load(Path(name), device)
+    policy, card = _load(Path(name), device, registry)
     check_recordable(policy)
     _check_greedy(policy, greedy)
     env = make_env(task)  # one env for the check and the rollouts (a Meta-World env takes ~2 s to build)

@@ -269,6 +269,10 @@ class FinetuneLearner(SoftQLearner):
         if self.bank_size is not None:
             self.policy.noise_bank_size = self.bank_size(self.updates)
 
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self._follow()  # a resumed run: alpha(t) and M(t) at the checkpoint's update count
+
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         self._follow()  # M(t) for this update's SVGD particles
         out = super().update(batch)
@@ -352,19 +356,23 @@ def build_learner(plan: FinetunePlan) -> FinetuneLearner:
     return FinetuneLearner(plan.init.policy, plan.cfg, plan.device, plan.tcfg.seed, plan.schedule)
 
 
-def run_finetune(plan: FinetunePlan, progress=None):
-    """Train with the shared replay loop (same progress, evaluation and curve as ``csql train``).
+def run_finetune(plan: FinetunePlan, progress=None, checkpoint: str | Path | None = None,
+                 resume: str | Path | None = None, on_eval=None):
+    """Train with the shared replay loop (same progress, evaluation, curve and checkpoints as ``csql train``).
 
-    Returns ``algos.TrainOutput``; the replay starts empty.
+    Returns ``algos.TrainOutput``; the replay starts empty (a resumed run: the checkpoint's).
+    A checkpoint records the init's weights hash and the schedule, so resuming with another init
+    or schedule is refused (``training._load_checkpoint`` compares the metadata).
     """
     from composable_sql.algos import train_replay_learner
     from composable_sql.tasks import make_env
 
     learner = build_learner(plan)
-    meta = {"task": plan.task, "algo": "sql-finetune", "seed": plan.tcfg.seed, "config": asdict(plan.cfg)}
+    meta = {"task": plan.task, "algo": "sql-finetune", "seed": plan.tcfg.seed, "config": asdict(plan.cfg),
+            "init": plan.init.parent.get("weights_sha256") or plan.init.ref, "schedule": plan.schedule.card()}
     task = plan.task
     return train_replay_learner(learner, plan.spec, plan.cfg, plan.tcfg, lambda: make_env(task), progress,
-                                None, None, meta)
+                                checkpoint, resume, meta, on_eval)
 
 
 def finetuned_card(plan: FinetunePlan, out, command: str) -> dict:

@@ -8,11 +8,15 @@ sums exactly to the reward (units: reward per step).
 ``swimmer-finish`` (Soft Q-Learning paper, the multi-modal exploration task). Swimmer-v5
 dynamics (dt = 0.04 s); per step
 
-    r = |v_x|  -  1e-4 ||a||^2  +  B * [x crosses x_finish at this step]
+    r = (|x_t| - |x_{t-1}|) / dt  -  1e-4 ||a||^2  +  B * [x crosses x_finish at this step]
 
-with x the swimmer's centre of mass (terms ``speed``, ``ctrl``, ``finish_bonus``;
-B = ``FINISH_BONUS`` = 10, given once per episode). Swimming either way earns the same
-speed reward (two modes); only the forward one reaches the bonus. The centre of mass, not
+with x the swimmer's centre of mass and x = 0 the start line (terms ``speed``, ``ctrl``,
+``finish_bonus``; B = ``FINISH_BONUS`` = 10, given once per episode). The first term is the
+speed away from the start line, in either direction: |v_x| while the swimmer moves away, -|v_x|
+while it comes back, so over an episode it telescopes to (|x_T| - |x_0|) / dt and swinging back
+and forth earns nothing (an earlier |v_x| reward paid for that: a DDPG run earned return 98 for
+0.28 m of net travel, docs/exploration.md). Swimming either way earns the same speed reward
+(two modes); only the forward one reaches the bonus. The centre of mass, not
 gymnasium's front tip: |v_x| of the tip pays for wiggling in place (measured: uniform-random
 actions earn mean |v_tip| 0.33 m/s but |v_com| 0.036 m/s; a 3k-step SQL run already found
 the wiggle, return 1026 for 0.75 m of displacement), while the centre of mass only moves
@@ -62,7 +66,7 @@ SWIMMER_HORIZON = 1000
 
 
 class SwimmerFinishEnv(gym.Env):
-    """Swimmer-v5 rewarded for |x velocity| plus a one-off bonus at the finish line (module docstring)."""
+    """Swimmer-v5 rewarded for its speed away from x = 0 plus a one-off bonus at the finish line (module docstring)."""
 
     metadata = {"render_modes": []}
 
@@ -111,7 +115,8 @@ class SwimmerFinishEnv(gym.Env):
         newly = (not self.crossed) and x >= self.finish_x
         self.crossed = self.crossed or newly
         terms = {
-            "speed": abs(v_x),  # |v_x|: either direction pays the same
+            # speed away from the start line x = 0, either direction: (|x_t| - |x_{t-1}|) / dt
+            "speed": (abs(x) - abs(x_before)) / self.dt,
             "ctrl": float(raw["reward_ctrl"]),  # -w ||a||^2 (gymnasium's)
             "finish_bonus": self.finish_bonus if newly else 0.0,  # once, when x first reaches the line
         }
@@ -275,7 +280,7 @@ def ant_any_metrics(final_infos: list[dict]) -> dict:
 
 register_task(TaskSpec(
     name="swimmer-finish", factory=SwimmerFinishEnv, horizon=SWIMMER_HORIZON,
-    description="Swimmer: |x speed| either way + one-off bonus at the finish line x = 1.5 m (exploration)",
+    description="Swimmer: speed away from x = 0 either way + one-off bonus at the line x = 1.5 m (exploration)",
     # alpha 0.03 (the reference's reward scale 30 for Swimmer): in a quick 8k-step check (seed 0) it beat 0.1,
     # eval return 36 vs 27 (random actions: ~27); see docs/exploration.md
     default_alpha=0.03, default_steps=100_000, reward_terms=("speed", "ctrl", "finish_bonus"),

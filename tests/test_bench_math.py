@@ -126,3 +126,30 @@ def test_manipulation_a_bad_variant_setting_stops_before_any_run(monkeypatch, ca
         bm.main()
     assert e.value.code == 2 and "--variant x: alpha must be > 0" in capsys.readouterr().err
     assert not (bm.RESULTS / "never_written.partial.jsonl").exists()
+
+
+def test_manipulation_merge_selects_relabels_and_refuses_a_seed_twice(monkeypatch, tmp_path):
+    import json
+
+    import bench.manipulation as bm
+
+    def row(learner: str, seed: int, success: float) -> dict:
+        return {"learner": learner, "task": "t", "seed": seed,
+                "curve": [{"step": 10, "success_rate": success, "mean_return": 1.0, "train_wall_s": 2.0}]}
+
+    monkeypatch.setattr(bm, "RESULTS", tmp_path)
+    monkeypatch.setattr(bm, "plot", lambda runs, path: None)
+    monkeypatch.setattr(bm, "write_json", lambda name, payload: (tmp_path / f"{name}.json").write_text(
+        json.dumps(payload)) and tmp_path / f"{name}.json")
+    base = {"command": "c", "machine": {}, "wall_s": 1.0, "config": {}}
+    (tmp_path / "a.json").write_text(json.dumps({**base, "runs": [row("sql-x", 0, 1.0), row("sac", 0, 0.0),
+                                                                  row("sql", 0, 0.5)]}))
+    (tmp_path / "b.json").write_text(json.dumps({**base, "runs": [row("sql", 1, 0.0), row("sac", 1, 1.0)]}))
+    assert bm.parse_part("a:sql-x=sql+sac") == ("a", {"sql-x": "sql", "sac": "sac"})
+    assert bm.parse_part("a") == ("a", None)
+    bm.merge(["a:sql-x=sql+sac", "b"], "m")
+    out = json.loads((tmp_path / "m.json").read_text())
+    assert sorted((r["learner"], r["seed"]) for r in out["runs"]) == [("sac", 0), ("sac", 1), ("sql", 0), ("sql", 1)]
+    assert out["summary"]["t"]["sql"]["success_mean"] == [0.5]  # sql-x's 1.0 and b's 0.0; a's own sql dropped
+    with pytest.raises(SystemExit, match="sql on t seed 0 twice"):
+        bm.merge(["a", "a:sql-x=sql"], "m2")

@@ -147,3 +147,26 @@ def test_maze_option_loads_a_users_maze_file(tmp_path):
     assert json.loads(res.stdout)["episodes"] == 3
     res = runner.invoke(app, ["solve", "--maze", str(tmp_path / "missing.txt")])
     assert res.exit_code == 1 and res.stderr.strip() == f"error: no maze file at {tmp_path / 'missing.txt'}"
+
+
+def test_eval_plot_rollout_take_a_registry_root(tmp_path):
+    """A name is looked up in --registry, not in $CSQL_REGISTRY; a missing root is one clear error."""
+    reg = tmp_path / "reg"
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--registry", str(reg), "--name",
+                              "mg-here", "--eval-every", "0", "--quiet", *TINY])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["eval", "mg-here", "--task", "multigoal", "--episodes", "2", "--json"])
+    assert res.exit_code == 1 and "no entry named 'mg-here'" in res.output  # not in the default registry
+    res = runner.invoke(app, ["eval", "mg-here@1", "--task", "multigoal", "--episodes", "2", "--json",
+                              "--registry", str(reg)])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["episodes"] == 2
+    out = tmp_path / "fig.png"
+    res = runner.invoke(app, ["plot", "mg-here", "--task", "multigoal", "-o", str(out), "--episodes", "2",
+                              "--registry", str(reg)])
+    assert res.exit_code == 0 and out.is_file(), res.output
+    rrd = tmp_path / "mg.rrd"
+    res = runner.invoke(app, ["rollout", "mg-here", "--task", "multigoal", "--rrd", str(rrd), "--registry", str(reg)])
+    assert res.exit_code == 0 and rrd.is_file(), res.output
+    res = runner.invoke(app, ["eval", "mg-here", "--task", "multigoal", "--registry", str(tmp_path / "nope")])
+    assert res.exit_code == 1 and "is not a folder" in res.output

@@ -24,6 +24,7 @@ from composable_sql.finetune import (
     init_arrays_equal,
     merge_weighted_q,
     plan_finetune,
+    run_finetune,
 )
 from composable_sql.networks import QNetwork
 from composable_sql.policy import EnergyPolicy
@@ -369,3 +370,40 @@ def test_schedule_objects_are_the_plain_functions_and_the_card_records_them():
     card = s.card()
     assert (card["alpha"]["start"], card["alpha"]["final"], card["alpha"]["anneal_steps"]) == (0.1, 0.001, 10)
     assert (card["noise_samples"]["start"], card["noise_samples"]["final"]) == (32, 4)
+
+
+def test_a_resumed_finetune_equals_one_long_run_and_another_schedule_is_refused(reg, tmp_path):
+    """Checkpoint mid-anneal (alpha and the shrinking bank), resume: the same networks as without the stop."""
+
+    def plan(steps: int, final: float = 0.01):
+        return plan_finetune("point-reach-left", "point-reach-up", steps=steps, alpha_final=final, anneal_steps=40,
+                             noise_samples=8, noise_samples_final=2, overrides=TINY_SQL[1:], registry=reg,
+                             train_overrides={"eval_every": 0, "learning_starts": 20})
+
+    def params(policy) -> torch.Tensor:
+        return torch.cat([p.detach().flatten() for p in policy.parameters()])
+
+    full = run_finetune(plan(90))
+    ck = tmp_path / "ft.ckpt"
+    run_finetune(plan(50), checkpoint=ck)  # 30 updates: part-way through the 40-update anneal
+    resumed = run_finetune(plan(90), resume=ck)
+    assert torch.equal(params(full.policy), params(resumed.policy))
+    assert resumed.policy.alpha == full.policy.alpha and resumed.policy.noise_bank_size == 2
+    with pytest.raises(CsqlError, match="checkpoint was made with schedule"):
+        run_finetune(plan(90, final=0.1), resume=ck)
+
+
+def test_cli_finetune_checkpoints_and_records(reg, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # --record-every writes under ./recordings
+    ck = tmp_path / "ft.ckpt"
+    common = ["finetune", "--init", "point-reach-left", "--task", "point-reach-up", "--registry", str(reg),
+              "--eval-episodes", "1", "--quiet", "--set=learning_starts=20", "--anneal-steps", "10", *TINY[1:]]
+    res = _invoke([*common, "--steps", "40", "--eval-every", "40", "--checkpoint", str(ck), "--record-every", "40",
+                   "--name", "ck-part"])
+    assert res.exit_code == 0 and ck.is_file(), res.output
+    assert list((tmp_path / "recordings").glob("ck-part-seed0*.rrd")), res.output
+    res = _invoke([*common, "--steps", "60", "--eval-every", "60", "--resume", str(ck), "--name", "ck-rest"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((Registry(reg).path("ck-rest", 1) / "card.json").read_text())["curve"][-1]["step"] == 60
+    res = _invoke([*common, "--resume", str(tmp_path / "none.ckpt")])
+    assert res.exit_code == 1 and "no checkpoint at" in res.output

@@ -61,10 +61,10 @@ def test_reward_terms_are_the_declared_ones_and_sum_to_the_reward(name):
         _, reward, terminated, _, info = env.step(a)
         assert set(info["reward_terms"]) == set(spec.reward_terms)
         if name == "swimmer-finish":
-            v_x = (info["x_position"] - prev["x_position"]) / dt
+            away = (abs(info["x_position"]) - abs(prev["x_position"])) / dt
             newly = not crossed and info["x_position"] >= FINISH_X
             crossed = crossed or newly
-            want = {"speed": abs(v_x), "ctrl": -1e-4 * float(np.sum(a.astype(np.float64) ** 2)),
+            want = {"speed": away, "ctrl": -1e-4 * float(np.sum(a.astype(np.float64) ** 2)),
                     "finish_bonus": FINISH_BONUS if newly else 0.0}
         else:
             want = {"healthy": 0.0 if terminated else 1.0, "ctrl": -0.5 * float(np.sum(a.astype(np.float64) ** 2))}
@@ -133,13 +133,30 @@ def test_crossing_the_finish_line_pays_once_and_sets_success():
 
 def test_backward_swimming_pays_speed_but_never_the_bonus():
     env = make_env("swimmer-finish")
-    env.reset(seed=0)
+    _, info = env.reset(seed=0)
     env.step(np.zeros(2, np.float32))
-    set_swimmer_x(env, -5.0)  # a jump of 5 m backward within one step: speed = 5 m / dt
-    _, _, _, _, info = env.step(np.zeros(2, np.float32))
-    assert info["reward_terms"]["speed"] == pytest.approx(5.0 / env.unwrapped.dt, rel=1e-3)
-    assert info["x_velocity"] < 0 and info["x_displacement"] < -4.9
-    assert info["reward_terms"]["finish_bonus"] == 0.0 and not info["crossed"]
+    set_swimmer_x(env, -5.0)  # a jump of 5 m backward within one step: speed = 5 m / dt (start is near x = 0)
+    _, _, _, _, after = env.step(np.zeros(2, np.float32))
+    dt = env.unwrapped.dt
+    assert after["reward_terms"]["speed"] == pytest.approx(5.0 / dt, rel=0.05)
+    assert after["x_velocity"] < 0 and after["x_displacement"] < -4.9
+    assert after["reward_terms"]["finish_bonus"] == 0.0 and not after["crossed"]
+
+
+def test_swinging_back_and_forth_earns_no_speed_reward():
+    """The speed term telescopes: out and back to the same x sums to zero, either side of the start line."""
+    env = make_env("swimmer-finish")
+    env.reset(seed=0)
+    zero = np.zeros(2, np.float32)
+    for side in (1.0, -1.0):
+        x0 = env.step(zero)[4]["x_position"]
+        total = 0.0
+        for dx in (0.3, 0.2, -0.2, -0.3):  # away then back
+            set_swimmer_x(env, side * dx)
+            total += env.step(zero)[4]["reward_terms"]["speed"]
+        x1 = env.step(zero)[4]["x_position"]
+        assert total == pytest.approx((abs(x1) - abs(x0)) / env.unwrapped.dt, abs=0.05)
+        assert abs(total) < 0.5  # against 1.0 m / dt = 25 of |v_x| paid for the same path
 
 
 def test_swimmer_metrics_count_forward_and_crossed_episodes():
