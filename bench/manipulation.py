@@ -290,17 +290,26 @@ def merge(names: list[str], name: str) -> None:
             part = json.loads((RESULTS / f"{n}.json").read_text())
         rows = part["runs"]
         if keep is not None:
+            missing = sorted(set(keep) - {r["learner"] for r in rows})
+            if missing:
+                raise SystemExit(f"error: --merge {text}: {n} has no runs of {', '.join(missing)}")
             rows = [{**r, "learner": keep[r["learner"]], "learner_in_source": r["learner"]}
                     for r in rows if r["learner"] in keep]
         parts.append(part)
         rows_of.append(rows)
     runs = [r for rows in rows_of for r in rows]
     seen: set[tuple] = set()
+    points: dict[tuple, tuple] = {}
     for r in runs:
         key = (r["task"], r["learner"], r["seed"])
         if key in seen:
             raise SystemExit(f"error: --merge has {key[1]} on {key[0]} seed {key[2]} twice")
         seen.add(key)
+        # the summary averages seed by seed at each point: every seed must have the same points
+        at = tuple((c["step"], "other_success_rate" in c) for c in r["curve"])
+        if points.setdefault(key[:2], at) != at:
+            raise SystemExit(f"error: --merge: {key[1]} on {key[0]} has other evaluation points (or modes) "
+                             f"in seed {key[2]} than in its other seeds")
     payload = {"benchmark": "manipulation", "command": command(), "merged_from": [
         {"name": n, "command": p["command"], "machine": p["machine"], "wall_s": p["wall_s"], "config": p["config"]}
         for n, p in zip(names, parts, strict=True)], "summary": summary(runs), "runs": runs}
@@ -333,6 +342,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.seeds < 1 or args.seed_start < 0:
         ap.error("--seeds must be >= 1 and --seed-start >= 0")
+    if args.seed_start and args.name == ap.get_default("name"):
+        ap.error("--seed-start: give the run its own --name (the default would overwrite manipulation.json)")
     if args.merge:
         merge(args.merge.split(","), args.name)
         return

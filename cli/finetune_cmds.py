@@ -60,7 +60,7 @@ def finetune(
         help="Write a Rerun recording of one evaluation episode every K env steps (0: off).")] = 0,
 ):
     """Fine-tune a pretrained policy (soft, DDPG or composed) on a task, annealing alpha; save a `finetuned` entry."""
-    from composable_sql.cli.main import _print_metrics, _recorder, _threads
+    from composable_sql.cli.main import _check_checkpoint, _print_metrics, _recorder, _threads
     from composable_sql.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
     from composable_sql.progress import training_progress
     from composable_sql.registry import Registry, validate_name
@@ -72,6 +72,7 @@ def finetune(
             raise CsqlError(f"--{name} must be >= {low} (got {val})")
     if resume is not None and not resume.is_file():
         raise CsqlError(f"no checkpoint at {resume}")
+    _check_checkpoint(checkpoint, checkpoint_every)
     reg = Registry(registry)
     name = validate_name(entry_name) if entry_name else default_entry_name(task)
     loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes),
@@ -88,11 +89,17 @@ def finetune(
         err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
     on_eval = _recorder(record_every, task, plan.spec, name, tcfg)
     run = {"checkpoint": checkpoint, "resume": resume, "on_eval": on_eval}
-    if quiet:
-        out = run_finetune(plan, **run)
-    else:
-        with training_progress(tcfg.steps, f"finetune {task}") as bar:
-            out = run_finetune(plan, bar, **run)
+    try:
+        if quiet:
+            out = run_finetune(plan, **run)
+        else:
+            with training_progress(tcfg.steps, f"finetune {task}") as bar:
+                out = run_finetune(plan, bar, **run)
+    except CsqlError as e:
+        if resume is not None and anneal_steps is None and "schedule.alpha.anneal_steps=" in str(e):
+            raise CsqlError(f"{e} (the default anneal is half of this run's updates, so it follows --steps; "
+                            "give the checkpoint's value with --anneal-steps)") from None
+        raise
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = finetuned_card(plan, out, command)
     entry = reg.save(name, out.policy, card, out.replay_states, out.replay_transitions)

@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from composable_sql.cli import REGISTRY_HELP
 from composable_sql.errors import CsqlError
 
 app = typer.Typer(
@@ -67,9 +68,6 @@ def _threads(n: int) -> None:
         import torch
 
         torch.set_num_threads(n)
-
-
-REGISTRY_HELP = "Registry root for a name or name@v (default: $CSQL_REGISTRY, else the policies/ store)."
 
 
 def _load(path: Path, device: str = "cpu", registry: Path | None = None):
@@ -144,6 +142,7 @@ def train(
             raise CsqlError(f"--{name.replace('_', '-')} must be >= 0 (got {val})")
     if resume is not None and not resume.is_file():
         raise CsqlError(f"no checkpoint at {resume}")
+    _check_checkpoint(checkpoint, checkpoint_every)
     if out is not None and out.exists() and not overwrite:
         raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
     reg = None
@@ -191,6 +190,26 @@ def train(
     if task == "multigoal" or spec.action == "discrete":
         out_console.print(f"plot:     csql plot {shown} --task {task} -o {png}", markup=False, highlight=False,
                           soft_wrap=True)
+
+
+def _check_checkpoint(checkpoint: Path | None, every: int | None) -> None:
+    """--checkpoint FILE must be writable now (not at the first save, after part of the run)."""
+    if checkpoint is None:
+        if every:
+            raise CsqlError("--checkpoint-every needs --checkpoint FILE")
+        return
+    if checkpoint.is_dir():
+        raise CsqlError(f"--checkpoint {checkpoint} is a folder; give a file name")
+    import tempfile
+
+    parent = checkpoint.absolute().parent
+    while not parent.exists():  # the save creates missing folders: test the nearest existing one
+        parent = parent.parent
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise CsqlError(f"--checkpoint: cannot write to {parent}/ ({e.strerror or e})") from None
 
 
 def _recorder(every: int, task: str, spec, name: str, tcfg):

@@ -18,7 +18,7 @@ from composable_sql.config_docs import apply_overrides, validate_config
 from composable_sql.ddpg import DDPGConfig, DDPGLearner
 from composable_sql.errors import CsqlError
 from composable_sql.sql import SoftQLearner, SQLConfig
-from composable_sql.training import TrainConfig, TrainResult, train
+from composable_sql.training import TrainConfig, TrainResult, loop_meta, train
 
 
 @dataclass
@@ -184,7 +184,7 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
     from composable_sql.tasks import make_env
 
     spec, algo_obj, cfg, tcfg, device = prepare(task, algo, *args, **kwargs)
-    meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg)}
+    meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg), "loop": loop_meta(tcfg)}
     extra = {}
     if on_eval is not None:
         if algo_obj.action != "continuous":

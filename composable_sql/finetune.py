@@ -366,10 +366,12 @@ def run_finetune(plan: FinetunePlan, progress=None, checkpoint: str | Path | Non
     """
     from composable_sql.algos import train_replay_learner
     from composable_sql.tasks import make_env
+    from composable_sql.training import loop_meta
 
     learner = build_learner(plan)
     meta = {"task": plan.task, "algo": "sql-finetune", "seed": plan.tcfg.seed, "config": asdict(plan.cfg),
-            "init": plan.init.parent.get("weights_sha256") or plan.init.ref, "schedule": plan.schedule.card()}
+            "loop": loop_meta(plan.tcfg), "init": plan.init.parent.get("weights_sha256") or plan.init.ref,
+            "schedule": plan.schedule.card()}
     task = plan.task
     return train_replay_learner(learner, plan.spec, plan.cfg, plan.tcfg, lambda: make_env(task), progress,
                                 checkpoint, resume, meta, on_eval)

@@ -63,6 +63,12 @@ class TrainResult:
 ProgressFn = Callable[[int, dict], None]
 
 
+def loop_meta(cfg: TrainConfig) -> dict:
+    """The loop settings a resumed run must share with its checkpoint (for the checkpoint's metadata)."""
+    return {"warmup_steps": cfg.warmup_steps, "learning_starts": cfg.learning_starts,
+            "updates_per_step": cfg.updates_per_step}
+
+
 def train(
     learner,
     env_fn: Callable[[], gym.Env],
@@ -212,6 +218,17 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
     tmp.replace(path)
 
 
+def first_difference(a, b, prefix: str = "") -> tuple[str, object, object] | None:
+    """The first (dotted key, a's value, b's value) where two nested dicts differ, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            found = first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else str(key))
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (prefix, a, b)
+
+
 def _load_checkpoint(path, meta) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -225,15 +242,9 @@ def _load_checkpoint(path, meta) -> dict:
     if meta is not None:
         saved = json.loads(state["meta"])
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
-        for key in sorted(set(saved) | set(want)):
-            a, b = saved.get(key), want.get(key)
-            if isinstance(a, dict) and isinstance(b, dict):  # name the config field that differs
-                diff = next((k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)), None)
-                if diff is not None:
-                    raise CsqlError(
-                        f"checkpoint was made with {key}.{diff}={a.get(diff)!r}, this run has {b.get(diff)!r}"
-                    )
-            elif a != b:
-                raise CsqlError(f"checkpoint was made with {key}={a!r}, this run has {b!r}")
+        diff = first_difference(saved, want)
+        if diff is not None:  # name the innermost field that differs
+            key, a, b = diff
+            raise CsqlError(f"checkpoint was made with {key}={a!r}, this run has {b!r}")
     return state
 

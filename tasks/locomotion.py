@@ -282,7 +282,7 @@ register_task(TaskSpec(
     name="swimmer-finish", factory=SwimmerFinishEnv, horizon=SWIMMER_HORIZON,
     description="Swimmer: speed away from x = 0 either way + one-off bonus at the line x = 1.5 m (exploration)",
     # alpha 0.03 (the reference's reward scale 30 for Swimmer): in a quick 8k-step check (seed 0) it beat 0.1,
-    # eval return 36 vs 27 (random actions: ~27); see docs/exploration.md
+    # eval return 36 vs 27 (random actions: ~27), under the earlier |v_x| reward; see docs/exploration.md
     default_alpha=0.03, default_steps=100_000, reward_terms=("speed", "ctrl", "finish_bonus"),
     metrics=swimmer_metrics, train_overrides={"eval_every": 10_000, "eval_episodes": 5},
 ))

@@ -143,7 +143,7 @@ def test_manipulation_merge_selects_relabels_and_refuses_a_seed_twice(monkeypatc
         json.dumps(payload)) and tmp_path / f"{name}.json")
     base = {"command": "c", "machine": {}, "wall_s": 1.0, "config": {}}
     (tmp_path / "a.json").write_text(json.dumps({**base, "runs": [row("sql-x", 0, 1.0), row("sac", 0, 0.0),
-                                                                  row("sql", 0, 0.5)]}))
+                                                                  row("sql", 0, 0.9)]}))
     (tmp_path / "b.json").write_text(json.dumps({**base, "runs": [row("sql", 1, 0.0), row("sac", 1, 1.0)]}))
     assert bm.parse_part("a:sql-x=sql+sac") == ("a", {"sql-x": "sql", "sac": "sac"})
     assert bm.parse_part("a") == ("a", None)
@@ -153,3 +153,11 @@ def test_manipulation_merge_selects_relabels_and_refuses_a_seed_twice(monkeypatc
     assert out["summary"]["t"]["sql"]["success_mean"] == [0.5]  # sql-x's 1.0 and b's 0.0; a's own sql dropped
     with pytest.raises(SystemExit, match="sql on t seed 0 twice"):
         bm.merge(["a", "a:sql-x=sql"], "m2")
+    with pytest.raises(SystemExit, match="has no runs of sqlx"):
+        bm.merge(["a:sqlx=sql"], "m2")
+    later = row("sql", 2, 1.0)
+    later["curve"][0]["step"] = 20
+    (tmp_path / "c.json").write_text(json.dumps({**base, "runs": [later]}))
+    with pytest.raises(SystemExit, match="other evaluation points"):
+        bm.merge(["b", "c"], "m2")
+    assert not (tmp_path / "m2.json").exists()

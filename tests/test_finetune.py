@@ -385,19 +385,28 @@ def test_a_resumed_finetune_equals_one_long_run_and_another_schedule_is_refused(
 
     full = run_finetune(plan(90))
     ck = tmp_path / "ft.ckpt"
-    run_finetune(plan(50), checkpoint=ck)  # 30 updates: part-way through the 40-update anneal
+    run_finetune(plan(50), checkpoint=ck)  # 31 updates: part-way through the 40-update anneal
+    fresh = build_learner(plan(90))
+    fresh.load_state_dict(torch.load(ck, weights_only=True)["learner"])
+    sch = plan(90).schedule
+    assert fresh.updates == 31 and fresh.policy.noise_bank_size == sch.bank_size()(31) == 3  # not 8, not 2
+    assert fresh.policy.alpha == pytest.approx(sch.alpha()(31), rel=1e-12)
     resumed = run_finetune(plan(90), resume=ck)
     assert torch.equal(params(full.policy), params(resumed.policy))
-    assert resumed.policy.alpha == full.policy.alpha and resumed.policy.noise_bank_size == 2
-    with pytest.raises(CsqlError, match="checkpoint was made with schedule"):
+    with pytest.raises(CsqlError, match=r"checkpoint was made with schedule\.alpha\.final=0\.01, this run has 0\.1"):
         run_finetune(plan(90, final=0.1), resume=ck)
+    other = plan_finetune("point-reach-up", "point-reach-up", steps=90, alpha_final=0.01, anneal_steps=40,
+                          noise_samples=8, noise_samples_final=2, overrides=TINY_SQL[1:], registry=reg,
+                          train_overrides={"eval_every": 0, "learning_starts": 20})
+    with pytest.raises(CsqlError, match="checkpoint was made with init="):
+        run_finetune(other, resume=ck)
 
 
 def test_cli_finetune_checkpoints_and_records(reg, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # --record-every writes under ./recordings
     ck = tmp_path / "ft.ckpt"
     common = ["finetune", "--init", "point-reach-left", "--task", "point-reach-up", "--registry", str(reg),
-              "--eval-episodes", "1", "--quiet", "--set=learning_starts=20", "--anneal-steps", "10", *TINY[1:]]
+              "--eval-episodes", "1", "--quiet", "--set=learning_starts=20", "--anneal-steps", "10", *TINY]
     res = _invoke([*common, "--steps", "40", "--eval-every", "40", "--checkpoint", str(ck), "--record-every", "40",
                    "--name", "ck-part"])
     assert res.exit_code == 0 and ck.is_file(), res.output
@@ -407,3 +416,11 @@ def test_cli_finetune_checkpoints_and_records(reg, tmp_path, monkeypatch):
     assert json.loads((Registry(reg).path("ck-rest", 1) / "card.json").read_text())["curve"][-1]["step"] == 60
     res = _invoke([*common, "--resume", str(tmp_path / "none.ckpt")])
     assert res.exit_code == 1 and "no checkpoint at" in res.output
+    res = _invoke([*common[:-len(TINY) - 2], *TINY, "--steps", "60", "--resume", str(ck), "--name", "ck-x"])
+    assert res.exit_code == 1 and "give the checkpoint's value with --anneal-steps" in res.output, res.output
+    for bad, msg in ((["--record-every", "-1"], "--record-every must be >= 0"),
+                     (["--checkpoint-every", "10"], "--checkpoint-every needs --checkpoint"),
+                     (["--checkpoint", str(tmp_path)], "is a folder")):
+        res = _invoke([*common, "--steps", "40", *bad, "--name", "never"])
+        assert res.exit_code == 1 and msg in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert "never@1" not in _refs(reg)

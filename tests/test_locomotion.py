@@ -131,14 +131,27 @@ def test_crossing_the_finish_line_pays_once_and_sets_success():
     assert info["reward_terms"]["finish_bonus"] == 0.0 and info["success"]
 
 
+def test_speed_term_is_a_function_of_consecutive_observations():
+    """Markov: speed = (|obs'[0]| - |obs[0]|) / dt, with x (the centre of mass) the observation's first entry."""
+    env = make_env("swimmer-finish")
+    obs, _ = env.reset(seed=3)
+    dt = env.unwrapped.dt
+    for a in actions("swimmer-finish", 40):
+        nxt, _, _, _, info = env.step(a)
+        want = (abs(float(nxt[0])) - abs(float(obs[0]))) / dt
+        assert info["reward_terms"]["speed"] == pytest.approx(want, abs=1e-4)  # obs is float32
+        obs = nxt
+
+
 def test_backward_swimming_pays_speed_but_never_the_bonus():
     env = make_env("swimmer-finish")
-    _, info = env.reset(seed=0)
-    env.step(np.zeros(2, np.float32))
-    set_swimmer_x(env, -5.0)  # a jump of 5 m backward within one step: speed = 5 m / dt (start is near x = 0)
+    env.reset(seed=0)
+    _, _, _, _, before = env.step(np.zeros(2, np.float32))
+    set_swimmer_x(env, -5.0)  # a jump of 5 m backward within one step, away from the line x = 0
     _, _, _, _, after = env.step(np.zeros(2, np.float32))
     dt = env.unwrapped.dt
-    assert after["reward_terms"]["speed"] == pytest.approx(5.0 / dt, rel=0.05)
+    want = (abs(after["x_position"]) - abs(before["x_position"])) / dt  # ~5 m / dt
+    assert after["reward_terms"]["speed"] == pytest.approx(want, rel=1e-9) and want > 4.8 / dt
     assert after["x_velocity"] < 0 and after["x_displacement"] < -4.9
     assert after["reward_terms"]["finish_bonus"] == 0.0 and not after["crossed"]
 
