@@ -214,6 +214,7 @@ def summary(runs: list[dict]) -> dict:
 
 def plot(runs: list[dict], path: Path) -> None:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -227,14 +228,14 @@ def plot(runs: list[dict], path: Path) -> None:
         colors.setdefault(learner, next(spare))
     both = any("other_success_rate" in c for r in runs for c in r["curve"])
     for j, task in enumerate(tasks):
-        labelled: set[str] = set()
+        labelled: dict[str, None] = {}  # learners in order of appearance
         for r in (r for r in runs if r["task"] == task):
             steps = [c["step"] for c in r["curve"]]
             wall = [c["train_wall_s"] for c in r["curve"]]
             succ = [c["success_rate"] for c in r["curve"]]
             ret = [c["mean_return"] for c in r["curve"]]
             label = None if r["learner"] in labelled else r["learner"]  # one legend entry per learner
-            labelled.add(r["learner"])
+            labelled[r["learner"]] = None
             kw = dict(color=colors[r["learner"]], marker="o", ms=3, alpha=0.8, label=label)
             axes[0, j].plot(steps, succ, **kw)
             if both:  # the other action mode, dashed (ours xi = 0, SAC sampled)
@@ -242,6 +243,14 @@ def plot(runs: list[dict], path: Path) -> None:
                 axes[0, j].plot(steps, other, **{**kw, "ls": "--", "alpha": 0.5, "label": None})
             axes[1, j].plot(wall, succ, **kw)
             axes[2, j].plot(steps, ret, **kw)
+        for learner in labelled:  # the mean over seeds, thick (a learner's seeds share their points)
+            rs = [r for r in runs if r["task"] == task and r["learner"] == learner]
+            if len(rs) > 1 and len({tuple(c["step"] for c in r["curve"]) for r in rs}) == 1:
+                steps = [c["step"] for c in rs[0]["curve"]]
+                for i, key in ((0, "success_rate"), (2, "mean_return")):
+                    mean = np.mean([[c[key] for c in r["curve"]] for r in rs], axis=0)
+                    axes[i, j].plot(steps, mean, color=colors[learner], lw=3, alpha=0.9,
+                                    label=f"{learner} mean of {len(rs)}" if i == 0 else None)
         axes[0, j].set_title(task, fontsize=10)
         axes[0, j].set_xlabel("env steps")
         axes[1, j].set_xlabel("training wall time [s]")
