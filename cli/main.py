@@ -243,7 +243,8 @@ def _recorder(every: int, task: str, spec, name: str, tcfg):
                           markup=False, highlight=False, soft_wrap=True)
 
     return PeriodicRecorder(every, lambda: make_env(task), folder, f"{name}-seed{tcfg.seed}",
-                            tcfg.seed + 7919, final_step=tcfg.steps, report=report, on_error=on_error)
+                            tcfg.seed + 7919, final_step=tcfg.steps, report=report, on_error=on_error,
+                            eval_every=tcfg.eval_every)
 
 
 def _print_metrics(metrics: dict, title: str) -> None:

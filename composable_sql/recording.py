@@ -462,8 +462,10 @@ class PeriodicRecorder:
 
     Recordings happen at evaluation points: at the first evaluation at or after each multiple of
     ``every`` (so with ``every`` a multiple of ``eval_every`` exactly every ``every`` steps), and at
-    the final evaluation (step ``final_step``). Each writes ``<out_dir>/<name>-step<t>.rrd`` with
-    ``record_rollouts`` (1 episode, evaluation seed ``seed``) and calls ``report(t, summary)``.
+    the final evaluation (step ``final_step``). Given ``eval_every``, whether a step is due depends on
+    the step alone, so a resumed run records at the steps the uninterrupted run would have.
+    Each writes ``<out_dir>/<name>-step<t>.rrd`` with ``record_rollouts`` (1 episode, evaluation
+    seed ``seed``) and calls ``report(t, summary)``.
     If ``<out_dir>`` already holds recordings of ``<name>`` (an earlier run), this run's are
     ``<name>-run<k>-step<t>.rrd`` with the smallest free k >= 2: a run never replaces another's.
     With ``on_error``, a failed recording calls ``on_error(t, exc)`` and training goes on.
@@ -479,9 +481,13 @@ class PeriodicRecorder:
         final_step: int | None = None,
         report: Callable[[int, RecordingSummary], None] | None = None,
         on_error: Callable[[int, Exception], None] | None = None,
+        eval_every: int | None = None,
     ):
         if every < 1:
             raise CsqlError(f"--record-every must be >= 1 env steps (got {every})")
+        # with the evaluation period known, "due" depends on t alone (a resumed run records where the
+        # uninterrupted one would); without it, on the steps seen so far
+        self.eval_every = eval_every
         self.every, self.env_fn, self.out_dir = int(every), env_fn, Path(out_dir)
         self.name, self.seed, self.final_step, self.report = name, int(seed), final_step, report
         self.on_error = on_error
@@ -504,8 +510,16 @@ class PeriodicRecorder:
     def path_at(self, t: int) -> Path:
         return self.out_dir / f"{self.prefix}-step{t}.rrd"
 
+    def due(self, t: int) -> bool:
+        """The first evaluation at or after a multiple of ``every``, or the final one."""
+        if t == self.final_step:
+            return True
+        if self.eval_every:  # a multiple of every lies in (t - eval_every, t]
+            return t // self.every > max(t - self.eval_every, 0) // self.every
+        return t >= self.next_due
+
     def __call__(self, t: int, policy) -> None:
-        if t < self.next_due and t != self.final_step:
+        if not self.due(t):
             return
         self.next_due = (t // self.every + 1) * self.every
         was_training = policy.training

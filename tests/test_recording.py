@@ -282,6 +282,26 @@ def test_periodic_recorder_rounds_to_evaluation_points_and_keeps_the_final_one(t
         PeriodicRecorder(0, lambda: make_env("multigoal"), tmp_path, "mg", 0)
 
 
+def test_periodic_recorder_knowing_the_evaluation_period_is_due_where_an_uninterrupted_run_is(tmp_path):
+    def dues(rec, steps):
+        out = []
+        for t in steps:
+            if rec.due(t):
+                out.append(t)
+                rec.next_due = (t // rec.every + 1) * rec.every  # what __call__ does after recording
+        return out
+
+    def make(**kw):
+        return PeriodicRecorder(70, lambda: make_env("multigoal"), tmp_path, "mg", 0, final_step=240, **kw)
+
+    steps = list(range(40, 241, 40))
+    assert dues(make(eval_every=40), steps) == dues(make(), steps) == [80, 160, 240]
+    # resumed at step 120 with a fresh recorder: the next recordings are the uninterrupted run's
+    assert dues(make(eval_every=40), steps[2:]) == [160, 240]
+    assert dues(make(), steps[2:]) == [120, 160, 240]  # without the period it cannot tell
+
+
+
 def test_mujoco_rollout_recording_has_the_scene_poses_and_series(mw_run, tmp_path):
     root, _ = mw_run
     out = tmp_path / "mw.rrd"
