@@ -9,15 +9,16 @@ and whether it crossed. A run "swims forward" when its mean final displacement i
 "crosses" when at least half of its final episodes crossed. The paper reports all SQL runs
 forward and ~80% of DDPG runs. Writes bench/results/swimmer.json and swimmer.png.
 
-    python bench/swimmer.py --seeds 3 --steps 22000 --eval-every 5500 --alpha 0.03 --jobs 1 --threads 1
+    python bench/swimmer.py --seeds 3 --steps 50000 --eval-every 10000 --jobs 2 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -101,24 +102,42 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=22_000)
-    ap.add_argument("--eval-every", type=int, default=5500)
+    ap.add_argument("--steps", type=int, default=50_000)
+    ap.add_argument("--eval-every", type=int, default=10_000)
     ap.add_argument("--alpha", type=float, default=0.03, help="SQL temperature (the task's default)")
     ap.add_argument("--final-episodes", type=int, default=5)
     ap.add_argument("--jobs", type=int, default=1, help="parallel processes (each gets threads)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--algos", default="sql,ddpg")
     ap.add_argument("--name", default="swimmer", help="result name: bench/results/NAME.json and NAME.png")
+    ap.add_argument("--from-partial", action="store_true",
+                    help="no training: write NAME.json / .png from the runs in NAME.partial.jsonl (a stopped run)")
     args = ap.parse_args()
     from composable_sql.tasks.locomotion import FINISH_BONUS, FINISH_X
 
     algos = args.algos.split(",")
-    jobs = [(a, s) for s in range(args.seeds) for a in algos]
+    partial = RESULTS / f"{args.name}.partial.jsonl"  # one line per finished run, written as runs finish
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs) as pool:
-        futs = [pool.submit(run_one, a, s, args.steps, args.threads, args.eval_every, args.alpha,
-                            args.final_episodes) for a, s in jobs]
-        runs = [f.result() for f in futs]
+    if args.from_partial:
+        runs = [json.loads(line) for line in partial.read_text().splitlines() if line]
+        algos = list(dict.fromkeys(r["algo"] for r in runs))
+        args.steps = max(c["step"] for r in runs for c in r["curve"])  # the stopped run's budget
+    else:
+        jobs = [(a, s) for s in range(args.seeds) for a in algos]
+        partial.write_text("")
+        runs = []
+        with ProcessPoolExecutor(args.jobs) as pool:
+            futs = [pool.submit(run_one, a, s, args.steps, args.threads, args.eval_every, args.alpha,
+                                args.final_episodes) for a, s in jobs]
+            for f in as_completed(futs):
+                runs.append(f.result())
+                with partial.open("a") as out:
+                    out.write(json.dumps(runs[-1]) + "\n")
+                r = runs[-1]
+                print(f"{r['algo']} seed {r['seed']}: {r['direction']}, displacement "
+                      f"{r['mean_final_x_displacement']:+.2f} m, crossed {r['crossed']} ({r['wall_s']:.0f} s)",
+                      flush=True)
+        runs.sort(key=lambda r: (r["seed"], algos.index(r["algo"])))
     summary = {}
     for algo in algos:
         rs = [r for r in runs if r["algo"] == algo]
@@ -138,7 +157,8 @@ def main() -> None:
                    "final_episodes": args.final_episodes, "sql_alpha": args.alpha, "jobs": args.jobs,
                    "reward": "speed away from x = 0, (|x_t| - |x_{t-1}|) / dt (before: |v_x|, the 15k / 22k runs)",
                    "threads_per_job": args.threads, "finish_x": FINISH_X, "finish_bonus": FINISH_BONUS,
-                   "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)"},
+                   "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)",
+                   "from_partial": args.from_partial},
         "summary": summary,
         "runs": runs,
         "total_wall_s": round(time.perf_counter() - t0, 1),
