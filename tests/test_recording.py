@@ -283,22 +283,21 @@ def test_periodic_recorder_rounds_to_evaluation_points_and_keeps_the_final_one(t
 
 
 def test_periodic_recorder_knowing_the_evaluation_period_is_due_where_an_uninterrupted_run_is(tmp_path):
-    def dues(rec, steps):
-        out = []
-        for t in steps:
-            if rec.due(t):
-                out.append(t)
-                rec.next_due = (t // rec.every + 1) * rec.every  # what __call__ does after recording
-        return out
+    policy, _ = load_any(GOLDEN)
 
-    def make(**kw):
-        return PeriodicRecorder(70, lambda: make_env("multigoal"), tmp_path, "mg", 0, final_step=240, **kw)
+    def recorded(steps, folder, **kw):
+        seen = []
+        rec = PeriodicRecorder(70, lambda: make_env("multigoal"), tmp_path / folder, "mg", 0, final_step=240,
+                               report=lambda t, s: seen.append(t), **kw)
+        for t in steps:
+            rec(t, policy)
+        return seen
 
     steps = list(range(40, 241, 40))
-    assert dues(make(eval_every=40), steps) == dues(make(), steps) == [80, 160, 240]
+    assert recorded(steps, "a", eval_every=40) == recorded(steps, "b") == [80, 160, 240]
     # resumed at step 120 with a fresh recorder: the next recordings are the uninterrupted run's
-    assert dues(make(eval_every=40), steps[2:]) == [160, 240]
-    assert dues(make(), steps[2:]) == [120, 160, 240]  # without the period it cannot tell
+    assert recorded(steps[2:], "c", eval_every=40) == [160, 240]
+    assert recorded(steps[2:], "d") == [120, 160, 240]  # without the period it cannot tell
 
 
 
