@@ -100,6 +100,8 @@ def validate_config(cfg) -> None:
             _check(len(value) >= 1 and all(h >= 1 for h in value), key, value, "one or more positive layer sizes")
         elif key == "value_proposal":
             _check(value in ("uniform", "sampler"), key, value, "'uniform' or 'sampler'")
+        elif key == "n_step_correction":
+            _check(value in ("none", "soft"), key, value, "'none' or 'soft'")
         elif key == "epsilon":
             _check(0 <= value <= 1, key, value, "in [0, 1]")
         elif key == "grad_clip":

@@ -97,3 +97,18 @@ def soft_bellman_target(
     bootstrap. All tensors [B]; reward units.
     """
     return reward + gamma * (1.0 - terminated) * next_value
+
+
+def soft_path_correction(v_mid: Tensor, q_mid: Tensor, discount_mid: Tensor) -> Tensor:
+    """The soft n-step return's correction: sum_{0<k<m} gamma^k (V(s_k) - Q(s_k, a_k)).
+
+    For the energy policy pi(a|s) = exp((Q(s, a) - V(s)) / alpha), V(s_k) - Q(s_k, a_k) = -alpha log pi(a_k|s_k)
+    for *any* action a_k, so (path consistency, Nachum et al. 2017; DESIGN §2)
+      Q(s_0, a_0) = sum_{k<m} gamma^k r_k + sum_{0<k<m} gamma^k (V(s_k) - Q(s_k, a_k)) + gamma^m V(s_m)
+    holds at the soft fixed point whatever actions the replay took: added to the m-step reward sum it makes the
+    n-step target free of the replayed actions' bias. Equivalently, it is the 1-step target plus the discounted
+    TD errors r_k + gamma V(s_{k+1}) - Q(s_k, a_k) of the window's later steps.
+    v_mid, q_mid: [B, n-1] at s_1 .. s_{n-1}; discount_mid: [B, n-1], gamma^k inside the window and 0 past its
+    end (k >= m). Returns [B].
+    """
+    return (discount_mid * (v_mid - q_mid)).sum(-1)

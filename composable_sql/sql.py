@@ -17,7 +17,7 @@ from composable_sql.networks import QNetwork, soft_update
 from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.seeding import seeded
-from composable_sql.soft_value import soft_bellman_target, soft_value_importance
+from composable_sql.soft_value import soft_bellman_target, soft_path_correction, soft_value_importance
 from composable_sql.svgd import energy_sampler_loss
 from composable_sql.temperature import FixedAlpha, LogLinearAlpha
 
@@ -66,7 +66,12 @@ class SQLConfig:
     """Gradient steps of the alpha anneal (with alpha_final > 0): alpha(t) = exp(log a + min(t/K, 1) log(a_f/a))."""
     n_step: int = 1
     """n-step TD targets: y = sum_{k<n} gamma^k r_{t+k} + gamma^n V(s_{t+n}), cut at an episode's end.
-    Uncorrected: the actions after t are the replayed ones, and their entropy terms are left out."""
+    Uncorrected by default (``n_step_correction``): the actions after t are the replayed ones, and their entropy
+    terms are left out."""
+    n_step_correction: str = "none"
+    """'none': the plain m-step reward sum above. 'soft': add sum_{0<k<m} gamma^k (V'(s_k) - Q'(s_k, a_k)) (target
+    nets), which makes the n-step target exact at the soft fixed point for any replayed actions
+    (``soft_value.soft_path_correction``); costs a soft value at every inner state (~n x the target's work)."""
     n_step_decay_steps: int = 0
     """0: n stays n_step. > 0: n falls linearly from n_step to 1 over this many gradient steps (rounded)."""
 
@@ -126,6 +131,11 @@ class SoftQLearner:
         return n_step_at(self.cfg.n_step, self.cfg.n_step_decay_steps, self.updates)
 
     @property
+    def wants_path(self) -> bool:
+        """Whether the next update needs the window's inner states and actions (the soft n-step correction)."""
+        return self.cfg.n_step_correction == "soft" and self.n_step > 1
+
+    @property
     def gamma(self) -> float:
         return self.cfg.gamma
 
@@ -137,18 +147,33 @@ class SoftQLearner:
         """y = r + gamma (1 - term) V_target(s'), V by importance sampling over M actions.
 
         An n-step batch (``discount`` = gamma^m per row, ``rew`` the m-step return, ``next_obs`` s_{t+m})
-        gives y = R_t^(m) + gamma^m (1 - term) V_target(s_{t+m}).
+        gives y = R_t^(m) + gamma^m (1 - term) V_target(s_{t+m}); with the window's inner steps (``mid_obs``,
+        ``mid_act``, ``mid_discount``: the soft correction) R_t^(m) gains sum_{0<k<m} gamma^k (V'(s_k) - Q'(s_k, a_k)).
         """
-        cfg, pol = self.cfg, self.policy
+        cfg = self.cfg
         with torch.no_grad():
-            acts, log_q = propose_actions(
-                pol, batch["next_obs"], cfg.value_particles, self.gen, cfg.value_proposal
-            )
-            q_next = self.q_target(batch["next_obs"], acts)  # [B, M]
-            if self.q2 is not None:  # clipped double Q: min over the two target nets, per action
-                q_next = torch.minimum(q_next, self.q2_target(batch["next_obs"], acts))
-            v_next = soft_value_importance(q_next, self.alpha, log_q)  # [B]
-            return soft_bellman_target(batch["rew"], batch["terminated"], v_next, batch.get("discount", cfg.gamma))
+            if "mid_obs" not in batch:
+                v_next = self._target_value(batch["next_obs"])
+                return soft_bellman_target(batch["rew"], batch["terminated"], v_next, batch.get("discount", cfg.gamma))
+            b, k, s_dim = batch["mid_obs"].shape
+            mid_obs = batch["mid_obs"].reshape(b * k, s_dim)
+            v = self._target_value(torch.cat([batch["next_obs"], mid_obs]))  # one pass: s_{t+m}, then s_{t+1..t+n-1}
+            v_next, v_mid = v[:b], v[b:].reshape(b, k)
+            q_mid = self._target_q(mid_obs, batch["mid_act"].reshape(b * k, -1)).reshape(b, k)
+            rew = batch["rew"] + soft_path_correction(v_mid, q_mid, batch["mid_discount"])
+            return soft_bellman_target(rew, batch["terminated"], v_next, batch["discount"])
+
+    def _target_q(self, obs: Tensor, acts: Tensor) -> Tensor:
+        """Q'(s, a) of the target net(s) for acts [B, M, A]: [B, M] (the min of the two with twin_q)."""
+        q = self.q_target(obs, acts)
+        if self.q2 is not None:  # clipped double Q: min over the two target nets, per action
+            q = torch.minimum(q, self.q2_target(obs, acts))
+        return q
+
+    def _target_value(self, obs: Tensor) -> Tensor:
+        """V'(s) [B] by importance sampling over ``value_particles`` proposed actions."""
+        acts, log_q = propose_actions(self.policy, obs, self.cfg.value_particles, self.gen, self.cfg.value_proposal)
+        return soft_value_importance(self._target_q(obs, acts), self.alpha, log_q)
 
     def q_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """0.5 (Q(s, a) - y)^2, mean over the batch (summed over Q1 and Q2 with twin_q). Returns (loss, Q1(s, a))."""

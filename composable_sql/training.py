@@ -156,7 +156,8 @@ def train(
         # 3. learn: one (or updates_per_step) gradient step(s) per env step
         if len(replay) >= cfg.learning_starts:
             for _ in range(cfg.updates_per_step):
-                learner.update(replay.sample(batch_size, rng, device, int(getattr(learner, "n_step", 1)), gamma))
+                n, path = int(getattr(learner, "n_step", 1)), bool(getattr(learner, "wants_path", False))
+                learner.update(replay.sample(batch_size, rng, device, n, gamma, path=path))
         # 4. evaluate on a separate env with its own seeds
         if (cfg.eval_every and t % cfg.eval_every == 0) or t == cfg.steps:
             e0 = time.perf_counter()

@@ -121,3 +121,95 @@ def test_n_step_decays_linearly_to_one_and_the_learner_follows_it():
     assert n_step_at(1, 100, 0) == 1  # a decay on 1-step targets does nothing (so --set n_step=1 alone works)
     with pytest.raises(CsqlError, match="n_step_decay_steps=-1: must be >= 0"):
         validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_decay_steps=-1"]))
+
+
+# -- the soft (path-consistency) correction ----------------------------------------------------------
+
+
+def test_soft_correction_makes_the_n_step_target_exact_at_the_fixed_point_for_any_actions():
+    """On a random deterministic MDP, Q* by soft value iteration; a window of random (off-policy) actions:
+    the corrected n-step target equals Q*(s_0, a_0) for every n, the plain one does not."""
+    from composable_sql.soft_value import soft_path_correction
+    from composable_sql.soft_vi import soft_value_iteration
+
+    rng = np.random.default_rng(0)
+    n_s, n_a, gamma, alpha = 6, 3, 0.9, 0.5
+    nxt = rng.integers(0, n_s, (n_s, n_a))
+    P = np.zeros((n_s, n_a, n_s))
+    P[np.arange(n_s)[:, None], np.arange(n_a), nxt] = 1.0
+    R = rng.normal(size=(n_s, n_a))
+    sol = soft_value_iteration(P, R, alpha, gamma, tol=1e-12)
+    s, a = [0], list(rng.integers(0, n_a, 6))  # replayed actions: uniform, not the energy policy's
+    for k in range(5):
+        s.append(int(nxt[s[k], a[k]]))
+    for n in range(1, 6):
+        plain = sum(gamma ** k * R[s[k], a[k]] for k in range(n))
+        k = np.arange(1, n)
+        corr = soft_path_correction(torch.tensor([sol.v[s[j]] for j in k])[None], torch.tensor(
+            [sol.q[s[j], a[j]] for j in k])[None], torch.tensor(gamma ** k)[None])
+        y = plain + corr.item() + gamma ** n * sol.v[s[n]]
+        assert y == pytest.approx(sol.q[s[0], a[0]], abs=1e-8)
+        if n > 1:
+            assert abs(plain + gamma ** n * sol.v[s[n]] - sol.q[s[0], a[0]]) > 1e-3  # the plain one is biased
+
+
+def test_sample_with_path_carries_the_inner_steps_and_masks_past_the_window():
+    buf = ReplayBuffer(1, 1, 16)
+    for i in range(10):
+        buf.add([i], [10.0 + i], 1.0, [i + 1], False, i == 4)
+    plain = buf.sample(64, np.random.default_rng(0), torch.device("cpu"), n_step=3, gamma=0.5)
+    b = buf.sample(64, np.random.default_rng(0), torch.device("cpu"), n_step=3, gamma=0.5, path=True)
+    for f in plain:  # the same draw and the same n-step fields
+        assert torch.equal(plain[f], b[f])
+    start = b["obs"][:, 0]
+    m = torch.round(torch.log(b["discount"]) / np.log(0.5))
+    assert b["mid_obs"].shape == (64, 2, 1) and b["mid_act"].shape == (64, 2, 1)
+    inside = b["mid_discount"] > 0
+    assert torch.equal(inside, torch.arange(1, 3)[None] < m[:, None])  # k < m
+    assert torch.allclose(b["mid_discount"][inside], (0.5 ** torch.arange(1, 3).float()).expand(64, 2)[inside])
+    k = torch.arange(1, 3).float()
+    assert torch.equal(b["mid_obs"][..., 0][inside], (start[:, None] + k).expand(64, 2)[inside])  # s_{t+k}
+    assert torch.equal(b["mid_act"][..., 0][inside], (10.0 + start[:, None] + k).expand(64, 2)[inside])
+    assert not bool(inside[start == 4].any())  # the episode ended at step 4: no inner step
+
+
+class _StateOnlyQ(torch.nn.Module):
+    """Q(s, a) = sum(s) whatever the action: on the uniform proposal its soft value is sum(s) + alpha A log 2."""
+
+    def forward(self, obs, act):
+        q = obs.sum(-1)
+        return q.unsqueeze(-1).expand(act.shape[:-1]) if act.dim() == obs.dim() + 1 else q
+
+
+@pytest.mark.parametrize("twin", [False, True])
+def test_learner_soft_target_adds_the_inner_entropy_terms(twin):
+    alpha, gamma = 0.5, 0.9
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=alpha, gamma=gamma, n_step=3, n_step_correction="soft",
+                                                 twin_q=twin), "cpu", 0)
+    learner.q_target = _StateOnlyQ()
+    if twin:
+        learner.q2_target = _StateOnlyQ()
+    assert learner.wants_path
+    ent = alpha * 2 * np.log(2.0)  # V(s) - Q(s, a) for this Q, any a
+    b = {"obs": torch.zeros(2, 2), "act": torch.zeros(2, 2), "rew": torch.tensor([1.0, 3.0]),
+         "next_obs": torch.tensor([[1.0, 0.0], [2.0, 2.0]]), "terminated": torch.tensor([0.0, 1.0]),
+         "truncated": torch.zeros(2), "discount": torch.tensor([gamma ** 3, gamma ** 2]),
+         "mid_obs": torch.randn(2, 2, 2), "mid_act": torch.rand(2, 2, 2) * 2 - 1,
+         "mid_discount": torch.tensor([[gamma, gamma ** 2], [gamma, 0.0]])}
+    y = learner.td_target(b)
+    assert y[0].item() == pytest.approx(1.0 + (gamma + gamma ** 2) * ent + gamma ** 3 * (1.0 + ent), rel=1e-5)
+    assert y[1].item() == pytest.approx(3.0 + gamma * ent, rel=1e-5)  # terminated: no bootstrap, inner terms stay
+
+
+def test_soft_correction_trains_end_to_end_and_is_validated():
+    loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
+    plain = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"],
+                          train_overrides=loop)
+    soft = train_on_task("multigoal", "sql", steps=150, seed=0,
+                         overrides=[*TINY_SQL, "n_step=3", "n_step_correction=soft"], train_overrides=loop)
+    pa = torch.cat([p.detach().flatten() for p in plain.policy.parameters()])
+    pb = torch.cat([p.detach().flatten() for p in soft.policy.parameters()])
+    assert torch.isfinite(pb).all() and not torch.equal(pa, pb)
+    assert not SoftQLearner(2, 2, tiny_sql_config(n_step=1, n_step_correction="soft"), "cpu", 0).wants_path
+    with pytest.raises(CsqlError, match="n_step_correction='tree': must be 'none' or 'soft'"):
+        validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_correction=tree"]))
