@@ -291,6 +291,10 @@ def merge(names: list[str], name: str) -> None:
     parts, rows_of = [], []
     for text in names:
         n, keep = parse_part(text)
+        src = RESULTS / (f"{n}.jsonl" if n.endswith(".partial") else f"{n}.json")
+        if not src.is_file():
+            raise SystemExit(f"error: --merge {text}: no {src} (name a result without .json; NAME.partial for a "
+                             "stopped run's NAME.partial.jsonl)")
         if n.endswith(".partial"):  # runs that finished before the benchmark was stopped
             rows = [json.loads(line) for line in (RESULTS / f"{n}.jsonl").read_text().splitlines() if line]
             part = {"command": "(interrupted run; finished runs only)", "machine": machine(), "wall_s": None,
@@ -320,8 +324,10 @@ def merge(names: list[str], name: str) -> None:
             raise SystemExit(f"error: --merge: {key[1]} on {key[0]} has other evaluation points (or modes) "
                              f"in seed {key[2]} than in its other seeds")
     payload = {"benchmark": "manipulation", "command": command(), "merged_from": [
-        {"name": n, "command": p["command"], "machine": p["machine"], "wall_s": p["wall_s"], "config": p["config"]}
+        {"name": n, "command": p["command"], "machine": p.get("machine"), "wall_s": p.get("wall_s"),
+         "config": p.get("config"), **({"merged_from": p["merged_from"]} if "merged_from" in p else {})}
         for n, p in zip(names, parts, strict=True)], "summary": summary(runs), "runs": runs}
+    # (a merged part keeps where its own parts came from)
     path = write_json(name, payload)
     plot(runs, RESULTS / f"{name}.png")
     print(f"wrote {path} and {RESULTS / (name + '.png')}")
@@ -347,7 +353,7 @@ def main() -> None:
     ap.add_argument("--name", default="manipulation")
     ap.add_argument("--merge", default="", help="comma-separated result names to merge into --name (no "
                     "training); NAME:a+b=c keeps learners a, b of that run and relabels b as c; "
-                    "NAME.partial.jsonl files (runs finished before an interruption) are accepted too")
+                    "NAME.partial (a stopped run's NAME.partial.jsonl: the runs that finished) is accepted too")
     args = ap.parse_args()
     if args.seeds < 1 or args.seed_start < 0:
         ap.error("--seeds must be >= 1 and --seed-start >= 0")

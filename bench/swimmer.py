@@ -10,6 +10,8 @@ and whether it crossed. A run "swims forward" when its mean final displacement i
 forward and ~80% of DDPG runs. Writes bench/results/swimmer.json and swimmer.png.
 
     python bench/swimmer.py --seeds 3 --steps 50000 --eval-every 10000 --jobs 2 --threads 1
+    python bench/swimmer.py --seeds 3 --seed-start 3 --jobs 2 --name swimmer_seeds35   # more seeds, then:
+    python bench/swimmer.py --merge swimmer_seeds02,swimmer_seeds35 --name swimmer
 """
 
 from __future__ import annotations
@@ -99,9 +101,34 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
     fig.savefig(path, dpi=90)
 
 
+def merged_runs(names: list[str]) -> tuple[list[dict], list[dict]]:
+    """The runs of several result files (bench/results/NAME.json), refusing a repeated (algo, seed) and
+    files run with other settings (steps, eval period, SQL alpha, final episodes, reward)."""
+    keys = ("steps", "eval_every", "sql_alpha", "final_episodes", "reward")
+    sources, runs, seen = [], [], set()
+    for name in names:
+        path = RESULTS / f"{name}.json"
+        if not path.is_file():
+            raise ValueError(f"--merge: no {path}")
+        data = json.loads(path.read_text())
+        if sources and any(data["config"].get(k) != sources[0]["config"].get(k) for k in keys):
+            k = next(k for k in keys if data["config"].get(k) != sources[0]["config"].get(k))
+            raise ValueError(f"--merge: {name} has {k}={data['config'].get(k)!r}, {names[0]} "
+                             f"{sources[0]['config'].get(k)!r}")
+        for r in data["runs"]:
+            if (r["algo"], r["seed"]) in seen:
+                raise ValueError(f"--merge: {r['algo']} seed {r['seed']} is in more than one of {', '.join(names)}")
+            seen.add((r["algo"], r["seed"]))
+            runs.append(r)
+        sources.append(data)
+    runs.sort(key=lambda r: (r["seed"], r["algo"]))
+    return runs, sources
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seed-start", type=int, default=0, help="first seed (seeds seed-start .. seed-start + seeds - 1)")
     ap.add_argument("--steps", type=int, default=50_000)
     ap.add_argument("--eval-every", type=int, default=10_000)
     ap.add_argument("--alpha", type=float, default=0.03, help="SQL temperature (the task's default)")
@@ -112,18 +139,32 @@ def main() -> None:
     ap.add_argument("--name", default="swimmer", help="result name: bench/results/NAME.json and NAME.png")
     ap.add_argument("--from-partial", action="store_true",
                     help="no training: write NAME.json / .png from the runs in NAME.partial.jsonl (a stopped run)")
+    ap.add_argument("--merge", default="", help="comma-separated result names: no training, write NAME.json / .png "
+                    "from their runs (each (algo, seed) once, all at the same --steps and final episodes)")
     args = ap.parse_args()
+    if args.seeds < 1 or args.seed_start < 0:
+        ap.error("--seeds must be >= 1 and --seed-start >= 0")
+    if args.seed_start and args.name == ap.get_default("name") and not args.merge:
+        ap.error("--seed-start: give the run its own --name (the default would overwrite swimmer.json)")
     from composable_sql.tasks.locomotion import FINISH_BONUS, FINISH_X
 
     algos = args.algos.split(",")
     partial = RESULTS / f"{args.name}.partial.jsonl"  # one line per finished run, written as runs finish
     t0 = time.perf_counter()
-    if args.from_partial:
+    if args.merge:
+        try:
+            runs, sources = merged_runs(args.merge.split(","))
+        except ValueError as e:
+            ap.error(str(e))
+        algos = list(dict.fromkeys(r["algo"] for r in runs))
+        args.steps, args.eval_every, args.alpha, args.final_episodes = (sources[0]["config"][k] for k in (
+            "steps", "eval_every", "sql_alpha", "final_episodes"))
+    elif args.from_partial:
         runs = [json.loads(line) for line in partial.read_text().splitlines() if line]
         algos = list(dict.fromkeys(r["algo"] for r in runs))
         args.steps = max(c["step"] for r in runs for c in r["curve"])  # the stopped run's budget
     else:
-        jobs = [(a, s) for s in range(args.seeds) for a in algos]
+        jobs = [(a, s) for s in range(args.seed_start, args.seed_start + args.seeds) for a in algos]
         partial.write_text("")
         runs = []
         with ProcessPoolExecutor(args.jobs) as pool:
@@ -158,7 +199,7 @@ def main() -> None:
                    "reward": "speed away from x = 0, (|x_t| - |x_{t-1}|) / dt (before: |v_x|, the 15k / 22k runs)",
                    "threads_per_job": args.threads, "finish_x": FINISH_X, "finish_bonus": FINISH_BONUS,
                    "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)",
-                   "from_partial": args.from_partial},
+                   "from_partial": args.from_partial, "merged_from": args.merge.split(",") if args.merge else []},
         "summary": summary,
         "runs": runs,
         "total_wall_s": round(time.perf_counter() - t0, 1),

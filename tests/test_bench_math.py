@@ -161,3 +161,49 @@ def test_manipulation_merge_selects_relabels_and_refuses_a_seed_twice(monkeypatc
     with pytest.raises(SystemExit, match="other evaluation points"):
         bm.merge(["b", "c"], "m2")
     assert not (tmp_path / "m2.json").exists()
+
+
+def test_manipulation_merge_takes_a_merged_part_and_names_a_missing_one(monkeypatch, tmp_path):
+    import json
+
+    import bench.manipulation as bm
+
+    run = {"learner": "sql", "task": "t", "seed": 0,
+           "curve": [{"step": 10, "success_rate": 1.0, "mean_return": 1.0, "train_wall_s": 2.0}]}
+    monkeypatch.setattr(bm, "RESULTS", tmp_path)
+    monkeypatch.setattr(bm, "plot", lambda runs, path: None)
+    monkeypatch.setattr(bm, "write_json", lambda name, payload: (tmp_path / f"{name}.json").write_text(
+        json.dumps(payload)) and tmp_path / f"{name}.json")
+    # a merged file has no machine / wall_s / config of its own, only where its parts came from
+    (tmp_path / "m.json").write_text(json.dumps({"command": "c", "merged_from": [{"name": "x"}], "runs": [run]}))
+    (tmp_path / "p.partial.jsonl").write_text(json.dumps({**run, "seed": 1}) + "\n")
+    bm.merge(["m", "p.partial"], "out")
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["merged_from"][0]["merged_from"] == [{"name": "x"}] and len(out["runs"]) == 2
+    with pytest.raises(SystemExit, match="no .*nope.json"):
+        bm.merge(["m", "nope"], "out2")
+    with pytest.raises(SystemExit, match="NAME.partial for"):
+        bm.merge(["p.partial.jsonl"], "out2")
+    assert not (tmp_path / "out2.json").exists()
+
+
+def test_swimmer_merge_refuses_a_repeated_seed_and_other_settings(monkeypatch, tmp_path):
+    import json
+
+    import bench.swimmer as bs
+
+    cfg = {"steps": 100, "eval_every": 50, "sql_alpha": 0.03, "final_episodes": 5, "reward": "r"}
+    monkeypatch.setattr(bs, "RESULTS", tmp_path)
+    (tmp_path / "a.json").write_text(json.dumps({"config": cfg, "runs": [{"algo": "sql", "seed": 1},
+                                                                         {"algo": "ddpg", "seed": 0}]}))
+    (tmp_path / "b.json").write_text(json.dumps({"config": cfg, "runs": [{"algo": "sql", "seed": 0}]}))
+    other = {"config": {**cfg, "steps": 200}, "runs": [{"algo": "sql", "seed": 5}]}
+    (tmp_path / "c.json").write_text(json.dumps(other))
+    runs, sources = bs.merged_runs(["a", "b"])
+    assert [(r["seed"], r["algo"]) for r in runs] == [(0, "ddpg"), (0, "sql"), (1, "sql")] and len(sources) == 2
+    with pytest.raises(ValueError, match="sql seed 1 is in more than one"):
+        bs.merged_runs(["a", "a"])
+    with pytest.raises(ValueError, match="c has steps=200, a 100"):
+        bs.merged_runs(["a", "c"])
+    with pytest.raises(ValueError, match="no .*d.json"):
+        bs.merged_runs(["a", "d"])
