@@ -79,6 +79,7 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     colors = {"sql": "tab:blue", "ddpg": "tab:orange"}
     labelled: set[str] = set()
+    curves_labelled: set[str] = set()
     for r in runs:
         c = colors.get(r["algo"], "gray")
         for k, xs in enumerate(r["x_paths"]):
@@ -87,7 +88,8 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
             axes[0].plot([10 * i for i in range(len(xs))], xs, color=c, alpha=0.5, lw=1, label=label)
         steps = [row["step"] for row in r["curve"]]
         axes[1].plot(steps, [row["mean_return"] for row in r["curve"]], color=c, alpha=0.7,
-                     label=r["algo"] if r["seed"] == 0 else None)
+                     label=r["algo"] if r["algo"] not in curves_labelled else None)
+        curves_labelled.add(r["algo"])
     axes[0].axhline(finish_x, color="k", ls="--", lw=1, label="finish line")
     axes[0].set_xlabel("episode step (final policy)")
     axes[0].set_ylabel("x of the centre of mass (m)")
@@ -156,7 +158,8 @@ def main() -> None:
             runs, sources = merged_runs(args.merge.split(","))
         except ValueError as e:
             ap.error(str(e))
-        algos = list(dict.fromkeys(r["algo"] for r in runs))
+        present = {r["algo"] for r in runs}
+        algos = [a for a in ("sql", "ddpg") if a in present] + sorted(present - {"sql", "ddpg"})
         args.steps, args.eval_every, args.alpha, args.final_episodes = (sources[0]["config"][k] for k in (
             "steps", "eval_every", "sql_alpha", "final_episodes"))
     elif args.from_partial:
