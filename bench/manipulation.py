@@ -297,7 +297,7 @@ def merge(names: list[str], name: str) -> None:
                              "stopped run's NAME.partial.jsonl)")
         if n.endswith(".partial"):  # runs that finished before the benchmark was stopped
             rows = [json.loads(line) for line in (RESULTS / f"{n}.jsonl").read_text().splitlines() if line]
-            part = {"command": "(interrupted run; finished runs only)", "machine": machine(), "wall_s": None,
+            part = {"command": "(interrupted run; finished runs only)", "machine": None, "wall_s": None,
                     "config": {"partial": True}, "runs": rows}
         else:
             part = json.loads((RESULTS / f"{n}.json").read_text())

@@ -106,7 +106,8 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
 def merged_runs(names: list[str]) -> tuple[list[dict], list[dict]]:
     """The runs of several result files (bench/results/NAME.json), refusing a repeated (algo, seed) and
     files run with other settings (steps, eval period, SQL alpha, final episodes, reward)."""
-    keys = ("steps", "eval_every", "sql_alpha", "final_episodes", "reward")
+    keys = ("task", "steps", "eval_every", "eval_episodes", "sql_alpha", "final_episodes", "reward", "finish_x",
+            "finish_bonus", "learners")
     sources, runs, seen = [], [], set()
     for name in names:
         path = RESULTS / f"{name}.json"
@@ -202,11 +203,18 @@ def main() -> None:
                    "reward": "speed away from x = 0, (|x_t| - |x_{t-1}|) / dt (before: |v_x|, the 15k / 22k runs)",
                    "threads_per_job": args.threads, "finish_x": FINISH_X, "finish_bonus": FINISH_BONUS,
                    "learners": "task defaults (2x128, batch 128, M 16, K 16; DDPG OU sigma 0.3)",
-                   "from_partial": args.from_partial, "merged_from": args.merge.split(",") if args.merge else []},
+                   "from_partial": args.from_partial},
         "summary": summary,
         "runs": runs,
-        "total_wall_s": round(time.perf_counter() - t0, 1),
+        # a merge: each part's own command, machine, settings and wall (this file's jobs / threads / wall are None)
+        **({"merged_from": [{"name": n, "command": p["command"], "machine": p["machine"], "config": p["config"],
+                             "total_wall_s": p["total_wall_s"]} for n, p in zip(args.merge.split(","), sources,
+                                                                                 strict=True)]}
+           if args.merge else {}),
+        "total_wall_s": None if args.merge else round(time.perf_counter() - t0, 1),
     }
+    if args.merge:
+        payload["config"] |= {"jobs": None, "threads_per_job": None}
     path = write_json(args.name, payload)
     plot(runs, RESULTS / f"{args.name}.png", FINISH_X)
     for algo, s in summary.items():

@@ -65,10 +65,7 @@ class ReplayBuffer:
         out |= {"rew": rew, "next_obs": self.next_obs[last], "terminated": self.terminated[last],
                 "discount": np.power(gamma, m).astype(np.float32)}
         if path:
-            k = np.arange(1, n_step)
-            ring = (idx[:, None] + k) % self.capacity  # [B, n-1]; inside the window: the same episode, in order
-            out |= {"mid_obs": self.obs[ring], "mid_act": self.act[ring],
-                    "mid_discount": np.where(k < m[:, None], gamma ** k, 0.0).astype(np.float32)}
+            out |= self.n_step_path(idx, m, n_step, gamma)
         return {f: torch.as_tensor(v, device=device) for f, v in out.items()}
 
     def n_step_window(self, idx: np.ndarray, n: int, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -87,6 +84,15 @@ class ReplayBuffer:
         m = take.sum(axis=1)  # >= 1: step 0 is always stored and never preceded
         rew = (np.where(take, self.rew[ring], 0.0) * gamma ** k).sum(axis=1).astype(np.float32)
         return rew, (idx + m - 1) % self.capacity, m
+
+    def n_step_path(self, idx: np.ndarray, m: np.ndarray, n: int, gamma: float) -> dict[str, np.ndarray]:
+        """The inner steps k = 1 .. n-1 of windows starting at idx [B] of lengths m [B] (``n_step_window``):
+        mid_obs [B, n-1, S] = s_{idx+k}, mid_act [B, n-1, A] = a_{idx+k}, mid_discount [B, n-1] = gamma^k for
+        k < m and 0 past the window's end (where the ring holds other steps: finite, weighted 0)."""
+        k = np.arange(1, n)
+        ring = (idx[:, None] + k) % self.capacity  # [B, n-1]; for k < m: the same episode, in time order
+        return {"mid_obs": self.obs[ring], "mid_act": self.act[ring],
+                "mid_discount": np.where(k < m[:, None], gamma ** k, 0.0).astype(np.float32)}
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to n distinct stored states, for the policy's bounded replay-state sample."""

@@ -70,7 +70,8 @@ class SQLConfig:
     terms are left out."""
     n_step_correction: str = "none"
     """'none': the plain m-step reward sum above. 'soft': add sum_{0<k<m} gamma^k (V'(s_k) - Q'(s_k, a_k)) (target
-    nets), which makes the n-step target exact at the soft fixed point for any replayed actions
+    nets), which makes the n-step target exact at the soft fixed point for any replayed actions (with the
+    estimated V' it has the 1-step target's fixed point: the added terms are then zero-mean TD errors)
     (``soft_value.soft_path_correction``); costs a soft value at every inner state (~n x the target's work)."""
     n_step_decay_steps: int = 0
     """0: n stays n_step. > 0: n falls linearly from n_step to 1 over this many gradient steps (rounded)."""
@@ -164,7 +165,7 @@ class SoftQLearner:
             return soft_bellman_target(rew, batch["terminated"], v_next, batch["discount"])
 
     def _target_q(self, obs: Tensor, acts: Tensor) -> Tensor:
-        """Q'(s, a) of the target net(s) for acts [B, M, A]: [B, M] (the min of the two with twin_q)."""
+        """Q'(s, a) of the target net(s), the min of the two with twin_q: acts [B, M, A] -> [B, M], [B, A] -> [B]."""
         q = self.q_target(obs, acts)
         if self.q2 is not None:  # clipped double Q: min over the two target nets, per action
             q = torch.minimum(q, self.q2_target(obs, acts))

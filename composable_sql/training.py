@@ -219,6 +219,11 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
     tmp.replace(path)
 
 
+ADDED_CONFIG_FIELDS = {"n_step_correction": "none"}
+"""Learner config fields added after checkpoints were first written, with the value an older run behaved as:
+a checkpoint without the field resumes a run that has it at this value (and is refused at any other)."""
+
+
 def first_difference(a, b, prefix: str = "") -> tuple[str, object, object] | None:
     """The first (dotted key, a's value, b's value) where two nested dicts differ, or None."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -243,6 +248,10 @@ def _load_checkpoint(path, meta) -> dict:
     if meta is not None:
         saved = json.loads(state["meta"])
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
+        if isinstance(saved.get("config"), dict) and isinstance(want.get("config"), dict):
+            # written before a config field existed: that run behaved as the field's original value
+            added = {k: v for k, v in ADDED_CONFIG_FIELDS.items() if k in want["config"]}
+            saved["config"] = {**added, **saved["config"]}
         diff = first_difference(saved, want)
         if diff is not None:  # name the innermost field that differs
             key, a, b = diff

@@ -152,3 +152,23 @@ def test_alpha_anneal_from_scratch_follows_log_linear_and_fixed_is_the_default()
     with pytest.raises(CsqlError, match="alpha_anneal_steps=5 needs alpha_final > 0"):
         validate_config(tiny_sql_config(alpha_anneal_steps=5))
     validate_config(tiny_sql_config(alpha_final=0.1, alpha_anneal_steps=5))
+
+
+def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original_value(tmp_path):
+    """A checkpoint whose config lacks n_step_correction (written before the field) resumes a run at 'none' only."""
+    import json
+
+    from composable_sql.errors import CsqlError
+
+    ck = tmp_path / "ck.pt"
+    train_on_task("multigoal", "sql", steps=60, seed=1, overrides=TINY_SQL, train_overrides=LOOP, checkpoint=ck)
+    state = torch.load(ck, weights_only=True)
+    meta = json.loads(state["meta"])
+    del meta["config"]["n_step_correction"]
+    state["meta"] = json.dumps(meta)
+    torch.save(state, ck)
+    out = train_on_task("multigoal", "sql", steps=80, seed=1, overrides=TINY_SQL, train_overrides=LOOP, resume=ck)
+    assert out.result.steps == 80
+    with pytest.raises(CsqlError, match="config.n_step_correction='none', this run has 'soft'"):
+        train_on_task("multigoal", "sql", steps=80, seed=1, overrides=[*TINY_SQL, "n_step_correction=soft"],
+                      train_overrides=LOOP, resume=ck)

@@ -39,7 +39,7 @@ def test_window_matches_a_brute_force_walk_through_the_ring(steps, capacity, n, 
     log = []
     for i in range(steps):
         term, trunc = ends[i] == "term", ends[i] == "trunc"
-        buf.add([i], [0.0], float(i + 1), [i + 1], term, trunc)
+        buf.add([i], [100.0 + i], float(i + 1), [i + 1], term, trunc)
         log.append((float(i + 1), term, trunc))
     oldest = steps - len(buf)  # time index of the oldest stored transition
     slots = np.array([(oldest + j) % capacity for j in range(len(buf))])
@@ -50,6 +50,16 @@ def test_window_matches_a_brute_force_walk_through_the_ring(steps, capacity, n, 
         assert rew[j] == pytest.approx(ret, rel=1e-6)
         assert last[j] == last_t % capacity
         assert buf.next_obs[last[j], 0] == last_t + 1  # s_{t+m}: the next state of the window's last step
+    path = buf.n_step_path(slots, m, n, gamma)  # the soft correction's inner steps, through the same ring
+    assert path["mid_obs"].shape == (len(slots), n - 1, 1)
+    for j in range(len(slots)):
+        t0 = oldest + j
+        for k in range(1, n):
+            if k < m[j]:  # inside the window: step t0 + k of the same episode
+                assert path["mid_obs"][j, k - 1, 0] == t0 + k and path["mid_act"][j, k - 1, 0] == 100.0 + t0 + k
+                assert path["mid_discount"][j, k - 1] == pytest.approx(gamma ** k)
+            else:
+                assert path["mid_discount"][j, k - 1] == 0.0
 
 
 def test_sample_one_step_is_unchanged_and_n_step_carries_the_discount():
@@ -179,6 +189,41 @@ class _StateOnlyQ(torch.nn.Module):
     def forward(self, obs, act):
         q = obs.sum(-1)
         return q.unsqueeze(-1).expand(act.shape[:-1]) if act.dim() == obs.dim() + 1 else q
+
+
+class _LinearQ(torch.nn.Module):
+    """Q(s, a) = sum(s) + a . w: action-dependent, so Q'(s_k, a_k) must be taken at the replayed a_k."""
+
+    def __init__(self, w):
+        super().__init__()
+        self.w = torch.tensor(w)
+
+    def forward(self, obs, act):
+        s = obs.sum(-1)
+        return (s.unsqueeze(-1) if act.dim() == obs.dim() + 1 else s) + act @ self.w
+
+
+def test_learner_soft_target_takes_q_at_the_replayed_inner_actions_and_the_twin_min():
+    alpha, gamma = 0.5, 0.9
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=alpha, gamma=gamma, n_step=3, n_step_correction="soft",
+                                                 twin_q=True), "cpu", 0)
+    learner.q_target, learner.q2_target = _LinearQ([1.0, -1.0]), _LinearQ([-1.0, 1.0])
+    g = torch.Generator().manual_seed(1)
+    b = {"obs": torch.zeros(3, 2), "act": torch.zeros(3, 2), "rew": torch.tensor([1.0, 3.0, -1.0]),
+         "next_obs": torch.randn(3, 2, generator=g), "terminated": torch.tensor([0.0, 1.0, 0.0]),
+         "truncated": torch.zeros(3), "discount": torch.tensor([gamma ** 3, gamma ** 2, gamma ** 3]),
+         "mid_obs": torch.randn(3, 2, 2, generator=g), "mid_act": torch.rand(3, 2, 2, generator=g) * 2 - 1,
+         "mid_discount": torch.tensor([[gamma, gamma ** 2], [gamma, 0.0], [gamma, gamma ** 2]])}
+    learner.gen.manual_seed(5)
+    y = learner.td_target(b)
+    # by hand: V' from the learner's estimator (its draw: s_{t+m} rows, then the inner states), Q' = min of the two
+    learner.gen.manual_seed(5)
+    v = learner._target_value(torch.cat([b["next_obs"], b["mid_obs"].reshape(6, 2)]))
+    v_next, v_mid = v[:3], v[3:].reshape(3, 2)
+    a = b["mid_act"]
+    q_mid = b["mid_obs"].sum(-1) - (a[..., 0] - a[..., 1]).abs()  # min(s + a0 - a1, s - a0 + a1)
+    want = b["rew"] + (b["mid_discount"] * (v_mid - q_mid)).sum(-1) + b["discount"] * (1 - b["terminated"]) * v_next
+    assert torch.allclose(y, want, atol=1e-5)
 
 
 @pytest.mark.parametrize("twin", [False, True])
