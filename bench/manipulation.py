@@ -296,11 +296,11 @@ def merge(names: list[str], name: str) -> None:
             raise SystemExit(f"error: --merge {text}: no {src} (name a result without .json; NAME.partial for a "
                              "stopped run's NAME.partial.jsonl)")
         if n.endswith(".partial"):  # runs that finished before the benchmark was stopped
-            rows = [json.loads(line) for line in (RESULTS / f"{n}.jsonl").read_text().splitlines() if line]
+            rows = [json.loads(line) for line in src.read_text().splitlines() if line]
             part = {"command": "(interrupted run; finished runs only)", "machine": None, "wall_s": None,
                     "config": {"partial": True}, "runs": rows}
         else:
-            part = json.loads((RESULTS / f"{n}.json").read_text())
+            part = json.loads(src.read_text())
         rows = part["runs"]
         if keep is not None:
             missing = sorted(set(keep) - {r["learner"] for r in rows})

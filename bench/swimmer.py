@@ -105,7 +105,7 @@ def plot(runs: list[dict], path: Path, finish_x: float) -> None:
 
 def merged_runs(names: list[str]) -> tuple[list[dict], list[dict]]:
     """The runs of several result files (bench/results/NAME.json), refusing a repeated (algo, seed) and
-    files run with other settings (steps, eval period, SQL alpha, final episodes, reward)."""
+    files run with other settings (``keys``)."""
     keys = ("task", "steps", "eval_every", "eval_episodes", "sql_alpha", "final_episodes", "reward", "finish_x",
             "finish_bonus", "learners")
     sources, runs, seen = [], [], set()
@@ -114,10 +114,10 @@ def merged_runs(names: list[str]) -> tuple[list[dict], list[dict]]:
         if not path.is_file():
             raise ValueError(f"--merge: no {path}")
         data = json.loads(path.read_text())
-        if sources and any(data["config"].get(k) != sources[0]["config"].get(k) for k in keys):
-            k = next(k for k in keys if data["config"].get(k) != sources[0]["config"].get(k))
-            raise ValueError(f"--merge: {name} has {k}={data['config'].get(k)!r}, {names[0]} "
-                             f"{sources[0]['config'].get(k)!r}")
+        for k in keys if sources else ():
+            ours, first = data["config"].get(k), sources[0]["config"].get(k)
+            if ours != first:
+                raise ValueError(f"--merge: {name} has {k}={ours!r}, {names[0]} {first!r}")
         for r in data["runs"]:
             if (r["algo"], r["seed"]) in seen:
                 raise ValueError(f"--merge: {r['algo']} seed {r['seed']} is in more than one of {', '.join(names)}")
@@ -147,7 +147,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.seeds < 1 or args.seed_start < 0:
         ap.error("--seeds must be >= 1 and --seed-start >= 0")
-    if args.seed_start and args.name == ap.get_default("name") and not args.merge:
+    if args.merge and (args.from_partial or args.seed_start):
+        ap.error("--merge trains nothing: it takes neither --from-partial nor --seed-start")
+    if args.seed_start and args.name == ap.get_default("name"):
         ap.error("--seed-start: give the run its own --name (the default would overwrite swimmer.json)")
     from composable_sql.tasks.locomotion import FINISH_BONUS, FINISH_X
 
