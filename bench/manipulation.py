@@ -8,7 +8,9 @@ one defined with ``--variant NAME:KEY=VAL;...``, picked by ``--learners``); its 
 is evaluated. The peer is Stable-Baselines3 SAC with its defaults (2x256, batch 256, automatic entropy,
 learning_starts 100), evaluated deterministically as SB3's `evaluate_policy` does.
 Both count an episode a success if ``info['success']`` was true at any step. ``--both-modes`` also evaluates
-each in its other action mode (ours with xi = 0, SAC sampled), on the same episode seeds, as ``other_*`` fields.
+each in its other action mode (ours with xi = 0, SAC sampled), on the same episode seeds, as ``other_*`` fields;
+``--greedy N`` also evaluates ours acting best-of-N by Q (``greedy_*`` fields: the argmax of Q over N sampler
+particles, the energy policy's deterministic action, as SAC's mean action is SAC's).
 
     python bench/manipulation.py --seeds 3 --jobs 2
     python bench/manipulation.py --tasks mw/reach-v3 --budgets 10000,20000,30000
@@ -19,6 +21,8 @@ each in its other action mode (ours with xi = 0, SAC sampled), on the same episo
         --name manipulation_mw_modes
     python bench/manipulation.py --tasks mw/reach-v3 --variant 'sql-a03:alpha=0.3' \\
         --variant 'sql-a03-utd2:alpha=0.3;updates_per_step=2' --learners sql-a03,sql-a03-utd2,sb3_sac
+    python bench/manipulation.py --tasks mw/reach-v3 --learners sql --seeds 3 --seed-start 6 --greedy 64 \\
+        --mw-budgets 10000,20000,30000,40000,50000 --name manipulation_mw_greedy68
 
 Writes bench/results/manipulation.json (config, machine, command, every run's curve) and
 manipulation.png (success and return vs env steps and vs wall time, one column per task).
@@ -75,9 +79,10 @@ def budget_points(task: str, budgets: list[int] | None) -> list[int]:
 
 
 def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: int, learner: str = "sql",
-             both_modes: bool = False, overrides: list[str] | None = None) -> dict:
-    """``both_modes``: also evaluate with xi = 0 (the sampler's deterministic action) at every point.
-    ``overrides``: the learner's ``--set`` list (default: ``SQL_VARIANTS[learner]``)."""
+             both_modes: bool = False, overrides: list[str] | None = None, greedy: int = 0) -> dict:
+    """``both_modes``: also evaluate with xi = 0 (the sampler's deterministic action) at every point;
+    ``greedy`` > 0: also evaluate acting best-of-``greedy`` by Q. ``overrides``: the learner's ``--set`` list
+    (default: ``SQL_VARIANTS[learner]``)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -92,14 +97,20 @@ def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: in
     for p in points:
         every = gcd(every, p)
     other: dict[int, dict] = {}
+    best: dict[int, dict] = {}
     on_eval = None
-    if both_modes:  # the training loop excludes this evaluation's time from train_wall_s, like its own
-        spec, det_env = get_task(task), make_env(task)
+    if both_modes or greedy > 0:  # the training loop excludes this evaluation's time from train_wall_s
+        spec, extra_env = get_task(task), make_env(task)
 
         def on_eval(t: int, policy) -> None:
-            if t in points:
-                other[t] = summarize(rollout(policy, det_env, episodes, seed + EVAL_SEED, deterministic=True),
+            if t not in points:
+                return
+            if both_modes:
+                other[t] = summarize(rollout(policy, extra_env, episodes, seed + EVAL_SEED, deterministic=True),
                                      spec.metrics)
+            if greedy > 0:
+                best[t] = summarize(rollout(policy, extra_env, episodes, seed + EVAL_SEED, greedy=greedy),
+                                    spec.metrics)
 
     if overrides is None:
         overrides = SQL_VARIANTS[learner]
@@ -107,8 +118,8 @@ def run_ours(task: str, seed: int, points: list[int], episodes: int, threads: in
     out = train_on_task(task, "sql", steps=points[-1], seed=seed, overrides=overrides,
                         train_overrides={"eval_every": every, "eval_episodes": episodes}, on_eval=on_eval)
     keep = set(points)
-    curve = [_with_other(_row(r), other.get(r["step"]), "deterministic") for r in out.result.curve
-             if r["step"] in keep]
+    curve = [_with_greedy(_with_other(_row(r), other.get(r["step"]), "deterministic"), best.get(r["step"]), greedy)
+             for r in out.result.curve if r["step"] in keep]
     return {"learner": learner, "overrides": overrides, "task": task, "seed": seed, "curve": curve,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
@@ -117,6 +128,13 @@ def _with_other(row: dict, ev: dict | None, mode: str) -> dict:
     """Add the other action mode's success and return to a curve row (``--both-modes``)."""
     if ev is not None:
         row.update(other_mode=mode, other_success_rate=ev["success_rate"], other_mean_return=ev["mean_return"])
+    return row
+
+
+def _with_greedy(row: dict, ev: dict | None, n: int) -> dict:
+    """Add the best-of-n-by-Q evaluation's success and return to a curve row (``--greedy N``)."""
+    if ev is not None:
+        row.update(greedy_n=n, greedy_success_rate=ev["success_rate"], greedy_mean_return=ev["mean_return"])
     return row
 
 
@@ -174,9 +192,9 @@ def parse_variants(specs: list[str]) -> dict[str, list[str]]:
 
 
 def _job(args) -> dict:
-    learner, task, seed, points, episodes, threads, both_modes, overrides = args
+    learner, task, seed, points, episodes, threads, both_modes, overrides, greedy = args
     if overrides is not None:
-        row = run_ours(task, seed, points, episodes, threads, learner, both_modes, overrides)
+        row = run_ours(task, seed, points, episodes, threads, learner, both_modes, overrides, greedy)
     else:
         row = run_sac(task, seed, points, episodes, threads, both_modes)
     last = row["curve"][-1]
@@ -209,6 +227,10 @@ def summary(runs: list[dict]) -> dict:
                 table[task][learner].update(other_mode=rs[0]["curve"][0]["other_mode"],
                                             other_success_mean=mean("other_success_rate"),
                                             other_return_mean=mean("other_mean_return"))
+            if all("greedy_success_rate" in c for x in rs for c in x["curve"]):  # --greedy N
+                table[task][learner].update(greedy_n=rs[0]["curve"][0]["greedy_n"],
+                                            greedy_success_mean=mean("greedy_success_rate"),
+                                            greedy_return_mean=mean("greedy_mean_return"))
     return table
 
 
@@ -227,6 +249,7 @@ def plot(runs: list[dict], path: Path) -> None:
     for learner in dict.fromkeys(r["learner"] for r in runs):  # --variant learners: the next spare colour
         colors.setdefault(learner, next(spare))
     both = any("other_success_rate" in c for r in runs for c in r["curve"])
+    greedy = any("greedy_success_rate" in c for r in runs for c in r["curve"])
     for j, task in enumerate(tasks):
         labelled: dict[str, None] = {}  # learners in order of appearance
         for r in (r for r in runs if r["task"] == task):
@@ -241,6 +264,9 @@ def plot(runs: list[dict], path: Path) -> None:
             if both:  # the other action mode, dashed (ours xi = 0, SAC sampled)
                 other = [c.get("other_success_rate", float("nan")) for c in r["curve"]]
                 axes[0, j].plot(steps, other, **{**kw, "ls": "--", "alpha": 0.5, "label": None})
+            if any("greedy_success_rate" in c for c in r["curve"]):  # ours acting best-of-N by Q, dotted
+                best = [c.get("greedy_success_rate", float("nan")) for c in r["curve"]]
+                axes[0, j].plot(steps, best, **{**kw, "ls": ":", "marker": "x", "alpha": 0.5, "label": None})
             axes[1, j].plot(wall, succ, **kw)
             axes[2, j].plot(steps, ret, **kw)
         for learner in labelled:  # the mean over seeds, thick (a learner's seeds share their points)
@@ -264,6 +290,8 @@ def plot(runs: list[dict], path: Path) -> None:
     title = "ours (SQL, stochastic policy) vs SB3 SAC\n(deterministic eval), one line per seed"
     if both:
         title += "\ndashed: the other mode (ours xi = 0, SAC sampled)"
+    if greedy:
+        title += "\ndotted (x): ours acting best-of-N by Q (--greedy)"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -319,7 +347,7 @@ def merge(names: list[str], name: str) -> None:
             raise SystemExit(f"error: --merge has {key[1]} on {key[0]} seed {key[2]} twice")
         seen.add(key)
         # the summary averages seed by seed at each point: every seed must have the same points
-        at = tuple((c["step"], "other_success_rate" in c) for c in r["curve"])
+        at = tuple((c["step"], "other_success_rate" in c, c.get("greedy_n")) for c in r["curve"])
         if points.setdefault(key[:2], at) != at:
             raise SystemExit(f"error: --merge: {key[1]} on {key[0]} has other evaluation points (or modes) "
                              f"in seed {key[2]} than in its other seeds")
@@ -345,6 +373,8 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--both-modes", action="store_true",
                     help="also evaluate each learner in its other action mode (ours xi = 0, SAC sampled)")
+    ap.add_argument("--greedy", type=int, default=0, metavar="N",
+                    help="also evaluate ours acting best-of-N by Q over N sampler particles (0: off)")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VAL;KEY=VAL",
                     help="define another of our learners by its --set overrides (repeatable), then name it in "
                     "--learners; e.g. --variant 'sql-a1:alpha=1.0' --variant 'sql-utd2:updates_per_step=2'")
@@ -357,6 +387,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.seeds < 1 or args.seed_start < 0:
         ap.error("--seeds must be >= 1 and --seed-start >= 0")
+    if args.greedy < 0:
+        ap.error(f"--greedy must be >= 0 (got {args.greedy})")
     if args.seed_start and args.name == ap.get_default("name"):
         ap.error("--seed-start: give the run its own --name (the default would overwrite manipulation.json)")
     if args.merge:
@@ -389,7 +421,7 @@ def main() -> None:
             for seed in range(args.seed_start, args.seed_start + args.seeds):
                 overrides = extra.get(learner, SQL_VARIANTS.get(learner))
                 jobs.append((learner, task, seed, points, args.eval_episodes, args.threads, args.both_modes,
-                             overrides))
+                             overrides, args.greedy))
     # task by task, seed by seed, both learners side by side: an interrupted run still has pairs
     jobs.sort(key=lambda j: (args.tasks.split(",").index(j[1]), j[2]))
     t0 = time.perf_counter()

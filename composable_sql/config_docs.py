@@ -69,8 +69,8 @@ def _check(ok: bool, key: str, value, want: str) -> None:
 
 POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
                  "eval_episodes", "fourier", "n_step")
-NONNEGATIVE_INTS = ("alpha_anneal_steps", "n_step_decay_steps", "warmup_steps", "learning_starts", "eval_every",
-                    "checkpoint_every", "state_sample", "seed")
+NONNEGATIVE_INTS = ("alpha_anneal_steps", "alpha_anneal_start", "n_step_decay_steps", "warmup_steps",
+                    "learning_starts", "eval_every", "checkpoint_every", "state_sample", "seed")
 POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
@@ -114,3 +114,6 @@ def validate_config(cfg) -> None:
         raise CsqlError(f"config alpha_final={final!r} needs alpha_anneal_steps >= 1 (got {steps!r})")
     if steps > 0 and not final > 0:
         raise CsqlError(f"config alpha_anneal_steps={steps!r} needs alpha_final > 0 (0: alpha stays fixed)")
+    delay = getattr(cfg, "alpha_anneal_start", 0)
+    if delay > 0 and not final > 0:
+        raise CsqlError(f"config alpha_anneal_start={delay!r} needs alpha_final > 0 (0: alpha stays fixed)")

@@ -325,7 +325,8 @@ def plan_finetune(
     keys = {o.split("=", 1)[0].strip().replace("-", "_") for o in overrides or []}
     if "hidden" in keys:
         raise CsqlError("--set hidden: the networks come from the init and cannot be resized when fine-tuning")
-    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps"})  # fine-tuning owns the alpha schedule
+    # fine-tuning owns the alpha schedule
+    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps", "alpha_anneal_start"})
     if owned:
         raise CsqlError(f"--set {owned[0]}: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
     if steps is not None and steps <= 0:
@@ -340,7 +341,9 @@ def plan_finetune(
         raise CsqlError(f"the init {init.ref} has alpha {a0:g}; give --alpha-start (> 0)")
     loop = {"warmup_steps": 0, "learning_starts": FINETUNE_LEARNING_STARTS, **(train_overrides or {})}
     cfg, tcfg = build_configs(spec, get_algo("sql"), steps, seed, a0 if a0 > 0 else None, overrides, loop)
-    cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0)
+    # the schedule below replaces a task's from-scratch alpha anneal: clear it so the card shows one schedule
+    cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0, alpha_final=0.0, alpha_anneal_steps=0,
+                  alpha_anneal_start=0)
     if "gamma" not in keys:  # the init's Q is in its own discount's units
         cfg = replace(cfg, gamma=init.policy.gamma)
     init.policy.gamma = cfg.gamma

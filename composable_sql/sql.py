@@ -63,7 +63,10 @@ class SQLConfig:
     alpha_final: float = 0.0
     """0: alpha stays fixed. > 0: alpha anneals log-linearly from alpha to this over alpha_anneal_steps updates."""
     alpha_anneal_steps: int = 0
-    """Gradient steps of the alpha anneal (with alpha_final > 0): alpha(t) = exp(log a + min(t/K, 1) log(a_f/a))."""
+    """Gradient steps K of the alpha anneal (with alpha_final > 0):
+    alpha(t) = exp(log a + clip((t - D) / K, 0, 1) log(a_f / a))."""
+    alpha_anneal_start: int = 0
+    """D above: gradient steps at the starting alpha before the anneal begins (with alpha_final > 0)."""
     n_step: int = 1
     """n-step TD targets: y = sum_{k<n} gamma^k r_{t+k} + gamma^n V(s_{t+n}), cut at an episode's end.
     Uncorrected by default (``n_step_correction``): the actions after t are the replayed ones, and their entropy
@@ -118,8 +121,9 @@ class SoftQLearner:
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
         # alpha(t): fixed, or log-linear from alpha to alpha_final (temperature.LogLinearAlpha); fine-tuning
         # replaces this schedule with its own
-        self.alpha_schedule = (LogLinearAlpha(cfg.alpha, cfg.alpha_final, cfg.alpha_anneal_steps)
-                               if cfg.alpha_final > 0 else FixedAlpha(cfg.alpha))
+        self.alpha_schedule = (
+            LogLinearAlpha(cfg.alpha, cfg.alpha_final, cfg.alpha_anneal_steps, cfg.alpha_anneal_start)
+            if cfg.alpha_final > 0 else FixedAlpha(cfg.alpha))
         self.updates = 0
 
     @property

@@ -18,17 +18,18 @@ class FixedAlpha:
 
 @dataclass(frozen=True)
 class LogLinearAlpha:
-    """log alpha moves linearly from log(start) to log(end) over ``steps`` steps, then stays:
+    """log alpha moves linearly from log(start) to log(end) over ``steps`` steps after ``delay`` steps, then stays:
 
-    alpha(t) = exp( log a0 + min(t / K, 1) * (log a1 - log a0) )
+    alpha(t) = exp( log a0 + clip((t - D) / K, 0, 1) * (log a1 - log a0) )
     """
 
     start: float
     end: float
     steps: int
+    delay: int = 0
 
     def __call__(self, step: int) -> float:
-        frac = 1.0 if self.steps <= 0 else min(max(step, 0) / self.steps, 1.0)
+        frac = 1.0 if self.steps <= 0 else min(max(step - self.delay, 0) / self.steps, 1.0)
         if frac >= 1.0:
             return self.end  # exactly the final value (no exp(log()) round-off on cards)
         return math.exp(math.log(self.start) + frac * (math.log(self.end) - math.log(self.start)))

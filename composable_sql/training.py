@@ -219,7 +219,7 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
     tmp.replace(path)
 
 
-ADDED_CONFIG_FIELDS = {"n_step_correction": "none"}
+ADDED_CONFIG_FIELDS = {"n_step_correction": "none", "alpha_anneal_start": 0}
 """Learner config fields added after checkpoints were first written, with the value an older run behaved as:
 a checkpoint without the field resumes a run that has it at this value (and is refused at any other)."""
 

@@ -16,6 +16,8 @@ n-step TD targets on top (3 seeds; ``--name manipulation_mw_nstep``, ``manipulat
 0.85; 5-step 0.35 / 0.42 / 0.67 / 0.65 / 0.63 (faster early, lower late); 5-step with n falling to 1 over
 30k updates (the default) 0.33 / 0.48 / 0.62 / 0.78 / 0.73; SB3 SAC 0.27 / 0.58 / 0.53 / 0.78 / 0.68.
 3 and 10 steps learned less than 5. The ``mw-*`` variants (``metaworld_variants``) keep 1-step targets.
+A late alpha anneal (0.3 held 15k updates, then to 0.03 over 25k; 9 seeds) and that with the sampler proposal
+(6-8 seeds) fixed some seeds and broke others (README Results, ``manipulation_mw_anneal*``): not adopted.
 """
 
 from __future__ import annotations

@@ -82,25 +82,30 @@ def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
     assert twin.twin_q and twin.value_proposal == "sampler" and twin.target_tau == 0.005  # task defaults kept
 
 
-def test_manipulation_both_modes_adds_the_other_action_mode_to_every_point(monkeypatch):
+def test_manipulation_both_modes_and_greedy_add_their_evaluations_to_every_point(monkeypatch):
     import bench.manipulation as bm
     from tests.helpers import TINY_SQL
 
     # a tiny variant that acts with its sampler and updates from step 10, so the second evaluation
     # would show in the sampled numbers if it touched the learner's noise or networks
     monkeypatch.setitem(bm.SQL_VARIANTS, "tiny", [*TINY_SQL, "warmup_steps=10", "learning_starts=10"])
-    row = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny", both_modes=True)
+    row = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny", both_modes=True, greedy=8)
     assert [c["step"] for c in row["curve"]] == [30, 60]
     assert all(c["other_mode"] == "deterministic" and 0 <= c["other_success_rate"] <= 1 for c in row["curve"])
+    assert all(c["greedy_n"] == 8 and 0 <= c["greedy_success_rate"] <= 1 for c in row["curve"])
     plain = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny")
-    assert "other_success_rate" not in plain["curve"][0]
-    # the extra evaluation leaves training alone: the sampled-mode numbers are the same
+    assert "other_success_rate" not in plain["curve"][0] and "greedy_success_rate" not in plain["curve"][0]
+    # the extra evaluations leave training alone: the sampled-mode numbers are the same
     assert [c["mean_return"] for c in plain["curve"]] == [c["mean_return"] for c in row["curve"]]
-    # and it is another evaluation: xi = 0 acts differently from the sampled policy
-    assert [c["other_mean_return"] for c in row["curve"]] != [c["mean_return"] for c in row["curve"]]
+    # and they are other evaluations: xi = 0 and best-of-8 act differently from the sampled policy
+    sampled, xi0 = ([c[k] for c in row["curve"]] for k in ("mean_return", "other_mean_return"))
+    assert xi0 != sampled
+    assert [c["greedy_mean_return"] for c in row["curve"]] not in (sampled, xi0)
     table = bm.summary([row])["multigoal"]["tiny"]
     assert table["other_mode"] == "deterministic" and len(table["other_success_mean"]) == 2
+    assert table["greedy_n"] == 8 and len(table["greedy_return_mean"]) == 2
     assert "other_mode" not in bm.summary([plain])["multigoal"]["tiny"]
+    assert "greedy_n" not in bm.summary([plain])["multigoal"]["tiny"]
 
 
 def test_manipulation_variants_parse_and_bad_specs_are_refused():

@@ -154,6 +154,25 @@ def test_alpha_anneal_from_scratch_follows_log_linear_and_fixed_is_the_default()
     validate_config(tiny_sql_config(alpha_final=0.1, alpha_anneal_steps=5))
 
 
+def test_a_delayed_alpha_anneal_holds_the_start_then_follows_the_log_linear_curve():
+    from composable_sql.config_docs import validate_config
+    from composable_sql.errors import CsqlError
+
+    cfg = tiny_sql_config(alpha=1.0, alpha_final=0.01, alpha_anneal_steps=4, alpha_anneal_start=3)
+    learner = SoftQLearner(2, 2, cfg, "cpu", 0)
+    seen = []
+    for _ in range(9):
+        learner.update(batch_of())
+        seen.append(learner.policy.alpha)
+    # alpha(t) after t = 1..9 updates: 1 until t = D = 3, then 10^(-2 (t - 3) / 4), then 0.01 from t = 7
+    want = [1.0, 1.0, 1.0, 10 ** -0.5, 0.1, 10 ** -1.5, 0.01, 0.01, 0.01]
+    assert seen == pytest.approx(want, rel=1e-12)
+    with pytest.raises(CsqlError, match="alpha_anneal_start=-1"):
+        validate_config(tiny_sql_config(alpha_final=0.1, alpha_anneal_steps=5, alpha_anneal_start=-1))
+    with pytest.raises(CsqlError, match="alpha_anneal_start=5 needs alpha_final > 0"):
+        validate_config(tiny_sql_config(alpha_anneal_start=5))
+
+
 def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original_value(tmp_path):
     """A checkpoint whose config lacks n_step_correction (written before the field) resumes a run at 'none' only."""
     import json
