@@ -176,6 +176,33 @@ def test_alpha_follows_the_log_linear_schedule_in_every_part_of_the_update(reg):
     assert want[3] == pytest.approx(np.exp(np.log(a0) + 0.5 * (np.log(a1) - np.log(a0))))
 
 
+def test_a_tasks_from_scratch_alpha_anneal_is_cleared_and_only_the_finetune_schedule_runs(reg, monkeypatch):
+    import dataclasses
+
+    import composable_sql.tasks as tasks_mod
+
+    real = tasks_mod.get_task
+    annealed = {"alpha_final": 0.001, "alpha_anneal_steps": 50, "alpha_anneal_start": 3}
+
+    def with_anneal(name):  # the target task as if it shipped a from-scratch anneal
+        spec = real(name)
+        if name != "point-reach-up":
+            return spec
+        return dataclasses.replace(spec, learner_overrides={**spec.learner_overrides, **annealed})
+
+    monkeypatch.setattr(tasks_mod, "get_task", with_anneal)
+    a0, a1, k = 0.5, 0.05, 4
+    plan = plan_finetune("point-reach-left", "point-reach-up", steps=300, alpha_start=a0, alpha_final=a1,
+                         anneal_steps=k, overrides=TINY_SQL[1:], registry=reg)
+    assert (plan.cfg.alpha, plan.cfg.alpha_final, plan.cfg.alpha_anneal_steps, plan.cfg.alpha_anneal_start) == \
+        (a0, 0.0, 0, 0)
+    learner = build_learner(plan)
+    schedule = LogLinearAlpha(a0, a1, k)
+    for t in range(k + 2):  # the task's held anneal would keep alpha at a0 for 3 updates
+        learner.update(_batch(seed=t))
+        assert learner.policy.alpha == pytest.approx(schedule(t + 1), rel=1e-12)
+
+
 def test_fine_tuning_noise_bank_shrinks_and_every_xi_comes_from_it(reg):
     plan = plan_finetune("point-reach-left", "point-reach-up", steps=300, anneal_steps=4, noise_samples=8,
                          noise_samples_final=2, overrides=TINY_SQL[1:], registry=reg)
