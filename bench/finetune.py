@@ -100,6 +100,30 @@ def pretrain_composed(family: str, tasks: tuple[str, ...], steps: int, folder: s
             "path": str(path), "final": {}}
 
 
+def parse_tasks(items: list[str], families: list[str]) -> dict[str, tuple[str, ...]]:
+    """``--tasks FAMILY=T1,T2`` (repeatable) -> {family: tasks}; exits with one line on a bad family or task."""
+    from composable_sql.errors import CsqlError
+    from composable_sql.tasks import get_task
+
+    out: dict[str, tuple[str, ...]] = {}
+    for item in items:
+        family, sep, names = item.partition("=")
+        tasks = tuple(t.strip() for t in names.split(",") if t.strip())
+        if not sep or not tasks:
+            sys.exit(f"error: --tasks takes FAMILY=T1,T2 (got {item!r})")
+        if family not in families or family == "compose":
+            sys.exit(f"error: --tasks {family}: not a pretrained family of this run ({', '.join(families)})")
+        for t in tasks:
+            try:
+                get_task(t)
+            except CsqlError as e:
+                sys.exit(f"error: --tasks {family}: {e}")
+            if t == FAMILIES[family]["pretrain"]:
+                sys.exit(f"error: --tasks {family}: {t} is the pretraining task; fine-tune on new tasks")
+        out[family] = tasks
+    return out
+
+
 def finetune_run(job) -> dict:
     task, init, seed, steps, every, episodes, threads, init_path = job
     import torch
@@ -228,6 +252,9 @@ def main() -> None:
     ap.add_argument("--steps", default="robosuite=6000,metaworld=15000,compose=5000",
                     help="fine-tuning budget per family")
     ap.add_argument("--eval-every", default="robosuite=1000,metaworld=2500,compose=1000")
+    ap.add_argument("--tasks", action="append", default=[], metavar="FAMILY=T1,T2",
+                    help="fine-tune on these tasks instead of the family's defaults (repeat per family), e.g. "
+                         "metaworld=mw/drawer-close-v3,mw/button-press-topdown-v3")
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
@@ -247,6 +274,11 @@ def main() -> None:
 
     pre, steps, every = per_family(args.pretrain_steps), per_family(args.steps), per_family(args.eval_every)
     families = args.families.split(",")
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        sys.exit(f"error: unknown family {unknown[0]!r}; known: {', '.join(FAMILIES)}")
+    for f, tasks in parse_tasks(args.tasks, families).items():
+        FAMILIES[f] = {**FAMILIES[f], "tasks": tasks}  # the worker processes get them through the jobs
     folder = args.out or tempfile.mkdtemp(prefix="csql-finetune-")
     done_pre, done_runs = read_partial(args.resume) if args.resume else ([], [])
     t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.explore_paths import direction_concentration
-from bench.finetune import curve_stats, read_partial, summarize
+from bench.finetune import curve_stats, parse_tasks, read_partial, summarize
 
 
 def test_concentration_is_one_for_a_single_direction_and_near_zero_for_opposite_pairs():
@@ -54,6 +54,19 @@ def test_read_partial_keeps_the_last_row_per_run_and_per_pretrained_policy(tmp_p
     pre, runs = read_partial(str(path))
     assert [p["path"] for p in pre] == ["b"]
     assert sorted((r["init"], r["auc"]) for r in runs) == [("maxent", 0.7), ("scratch", 0.2)]
+
+
+def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
+    assert parse_tasks(["metaworld=mw/drawer-close-v3, mw/push-v3"], ["metaworld"]) == \
+        {"metaworld": ("mw/drawer-close-v3", "mw/push-v3")}
+    assert parse_tasks([], ["metaworld"]) == {}
+    for item, families, message in (("metaworld", ["metaworld"], "takes FAMILY=T1,T2"),
+                                    ("robosuite=reach-right", ["metaworld"], "not a pretrained family"),
+                                    ("compose=reach-left", ["compose"], "not a pretrained family"),
+                                    ("metaworld=mw/nope-v3", ["metaworld"], "unknown Meta-World task"),
+                                    ("metaworld=mw-explore", ["metaworld"], "is the pretraining task")):
+        with pytest.raises(SystemExit, match=message):
+            parse_tasks([item], families)
 
 
 def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
