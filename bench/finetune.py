@@ -108,11 +108,13 @@ def parse_tasks(items: list[str], families: list[str]) -> dict[str, tuple[str, .
     out: dict[str, tuple[str, ...]] = {}
     for item in items:
         family, sep, names = item.partition("=")
-        tasks = tuple(t.strip() for t in names.split(",") if t.strip())
+        tasks = tuple(dict.fromkeys(t.strip() for t in names.split(",") if t.strip()))  # each task once
         if not sep or not tasks:
             sys.exit(f"error: --tasks takes FAMILY=T1,T2 (got {item!r})")
         if family not in families or family == "compose":
             sys.exit(f"error: --tasks {family}: not a pretrained family of this run ({', '.join(families)})")
+        if family in out:
+            sys.exit(f"error: --tasks {family} given twice; list all its tasks in one FAMILY=T1,T2")
         for t in tasks:
             try:
                 get_task(t)
@@ -277,8 +279,7 @@ def main() -> None:
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         sys.exit(f"error: unknown family {unknown[0]!r}; known: {', '.join(FAMILIES)}")
-    for f, tasks in parse_tasks(args.tasks, families).items():
-        FAMILIES[f] = {**FAMILIES[f], "tasks": tasks}  # the worker processes get them through the jobs
+    targets = {f: FAMILIES[f]["tasks"] for f in families} | parse_tasks(args.tasks, families)
     folder = args.out or tempfile.mkdtemp(prefix="csql-finetune-")
     done_pre, done_runs = read_partial(args.resume) if args.resume else ([], [])
     t0 = time.perf_counter()
@@ -291,7 +292,7 @@ def main() -> None:
         jobs = []  # seed-major: a run stopped early still has every task at its first seeds
         for seed in range(args.seeds):
             for f in families:
-                for task in FAMILIES[f]["tasks"]:
+                for task in targets[f]:
                     for init, algo in FAMILIES[f]["inits"]:
                         jobs.append((task, init, seed, steps[f], every[f], args.eval_episodes, args.threads,
                                      paths.get((f, algo))))
@@ -308,7 +309,7 @@ def main() -> None:
                 f.write(json.dumps(runs[-1], default=float) + "\n")
     order = {(j[0], j[1], j[2]): i for i, j in enumerate(jobs)}
     runs.sort(key=lambda r: order[(r["task"], r["init"], r["seed"])])
-    task_steps = {t: steps[f] for f in families for t in FAMILIES[f]["tasks"]}
+    task_steps = {t: steps[f] for f in families for t in targets[f]}
     payload = {"benchmark": "finetune", "command": command(), "machine": machine(), "config": vars(args),
                "wall_s": round(time.perf_counter() - t0, 1), "pretrained": pretrained,
                "summary": summarize(runs, task_steps), "runs": runs}

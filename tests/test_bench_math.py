@@ -57,7 +57,7 @@ def test_read_partial_keeps_the_last_row_per_run_and_per_pretrained_policy(tmp_p
 
 
 def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
-    assert parse_tasks(["metaworld=mw/drawer-close-v3, mw/push-v3"], ["metaworld"]) == \
+    assert parse_tasks(["metaworld=mw/drawer-close-v3, mw/push-v3,mw/drawer-close-v3"], ["metaworld"]) == \
         {"metaworld": ("mw/drawer-close-v3", "mw/push-v3")}
     assert parse_tasks([], ["metaworld"]) == {}
     for item, families, message in (("metaworld", ["metaworld"], "takes FAMILY=T1,T2"),
@@ -67,6 +67,8 @@ def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
                                     ("metaworld=mw-explore", ["metaworld"], "is the pretraining task")):
         with pytest.raises(SystemExit, match=message):
             parse_tasks([item], families)
+    with pytest.raises(SystemExit, match="metaworld given twice"):
+        parse_tasks(["metaworld=mw/push-v3", "metaworld=mw/reach-v3"], ["metaworld"])
 
 
 def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
