@@ -140,7 +140,7 @@ def _with_greedy(row: dict, ev: dict | None, n: int) -> dict:
 
 def _row(r: dict) -> dict:
     row = {k: r[k] for k in ("step", "train_wall_s", "success_rate", "mean_return") if k in r}
-    for k in ("collision_rate", "final_distance"):
+    for k in ("collision_rate", "final_distance", "alpha"):
         if k in r:
             row[k] = r[k]
     return row

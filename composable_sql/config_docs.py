@@ -71,7 +71,7 @@ POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_
                  "eval_episodes", "fourier", "n_step")
 NONNEGATIVE_INTS = ("alpha_anneal_steps", "alpha_anneal_start", "n_step_decay_steps", "warmup_steps",
                     "learning_starts", "eval_every", "checkpoint_every", "state_sample", "seed")
-POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor")
+POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor", "alpha_lr")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
 
@@ -108,12 +108,16 @@ def validate_config(cfg) -> None:
             _check(value >= 0, key, value, ">= 0 (0: no clipping)")
         elif key == "alpha_final":
             _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
+        elif key == "alpha_target_spread":
+            _check(0 <= value < 1, key, value, "in [0, 1) (0: off)")
     # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
     final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
     if final > 0 and steps < 1:
         raise CsqlError(f"config alpha_final={final!r} needs alpha_anneal_steps >= 1 (got {steps!r})")
     if steps > 0 and not final > 0:
         raise CsqlError(f"config alpha_anneal_steps={steps!r} needs alpha_final > 0 (0: alpha stays fixed)")
+    if final > 0 and getattr(cfg, "alpha_target_spread", 0.0) > 0:
+        raise CsqlError("config alpha_target_spread and alpha_final are two alpha schedules: give one of them")
     delay = getattr(cfg, "alpha_anneal_start", 0)
     if delay > 0 and not final > 0:
         raise CsqlError(f"config alpha_anneal_start={delay!r} needs alpha_final > 0 (0: alpha stays fixed)")

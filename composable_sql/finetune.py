@@ -326,7 +326,8 @@ def plan_finetune(
     if "hidden" in keys:
         raise CsqlError("--set hidden: the networks come from the init and cannot be resized when fine-tuning")
     # fine-tuning owns the alpha schedule
-    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps", "alpha_anneal_start"})
+    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps", "alpha_anneal_start",
+                           "alpha_target_spread", "alpha_lr"})
     if owned:
         raise CsqlError(f"--set {owned[0]}: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
     if steps is not None and steps <= 0:
@@ -343,7 +344,7 @@ def plan_finetune(
     cfg, tcfg = build_configs(spec, get_algo("sql"), steps, seed, a0 if a0 > 0 else None, overrides, loop)
     # the schedule below replaces a task's from-scratch alpha anneal: clear it so the card shows one schedule
     cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0, alpha_final=0.0, alpha_anneal_steps=0,
-                  alpha_anneal_start=0)
+                  alpha_anneal_start=0, alpha_target_spread=0.0)
     if "gamma" not in keys:  # the init's Q is in its own discount's units
         cfg = replace(cfg, gamma=init.policy.gamma)
     init.policy.gamma = cfg.gamma

@@ -19,7 +19,7 @@ from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_path_correction, soft_value_importance
 from composable_sql.svgd import energy_sampler_loss
-from composable_sql.temperature import FixedAlpha, LogLinearAlpha
+from composable_sql.temperature import FixedAlpha, LogLinearAlpha, SpreadAlpha, particle_log_spread
 
 
 @dataclass
@@ -67,6 +67,12 @@ class SQLConfig:
     alpha(t) = exp(log a + clip((t - D) / K, 0, 1) log(a_f / a))."""
     alpha_anneal_start: int = 0
     """D above: gradient steps at the starting alpha before the anneal begins (with alpha_final > 0)."""
+    alpha_target_spread: float = 0.0
+    """0: off. In (0, 1): alpha adapts from ``alpha`` (SAC's temperature dual, ``temperature.SpreadAlpha``) so that
+    the geometric mean over action dims of the sampler particles' std per state, averaged over each batch, tracks
+    this value (SAC's entropy target -dim(A) is a per-dim Gaussian std of ~0.09). Not with alpha_final."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha with ``alpha_target_spread``."""
     n_step: int = 1
     """n-step TD targets: y = sum_{k<n} gamma^k r_{t+k} + gamma^n V(s_{t+n}), cut at an episode's end.
     Uncorrected by default (``n_step_correction``): the actions after t are the replayed ones, and their entropy
@@ -119,11 +125,16 @@ class SoftQLearner:
         self.s_opt = torch.optim.Adam(self.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=_fused(self.device))
         self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
-        # alpha(t): fixed, or log-linear from alpha to alpha_final (temperature.LogLinearAlpha); fine-tuning
-        # replaces this schedule with its own
-        self.alpha_schedule = (
-            LogLinearAlpha(cfg.alpha, cfg.alpha_final, cfg.alpha_anneal_steps, cfg.alpha_anneal_start)
-            if cfg.alpha_final > 0 else FixedAlpha(cfg.alpha))
+        # alpha(t): fixed, log-linear from alpha to alpha_final (temperature.LogLinearAlpha), or adapted to a
+        # target spread (temperature.SpreadAlpha); fine-tuning replaces this schedule with its own
+        self.alpha_schedule: FixedAlpha | LogLinearAlpha | SpreadAlpha
+        if cfg.alpha_target_spread > 0:
+            self.alpha_schedule = SpreadAlpha(cfg.alpha, cfg.alpha_target_spread, cfg.alpha_lr)
+        elif cfg.alpha_final > 0:
+            self.alpha_schedule = LogLinearAlpha(cfg.alpha, cfg.alpha_final, cfg.alpha_anneal_steps,
+                                                 cfg.alpha_anneal_start)
+        else:
+            self.alpha_schedule = FixedAlpha(cfg.alpha)
         self.updates = 0
 
     @property
@@ -216,6 +227,10 @@ class SoftQLearner:
         s_loss.backward()
         self._clip(self.policy.sampler)
         self.s_opt.step()
+        if isinstance(self.alpha_schedule, SpreadAlpha):  # the dual step on log alpha, from fresh particles
+            with torch.no_grad():
+                spread = particle_log_spread(self.policy.sample(batch["obs"], cfg.kernel_particles, self.gen))
+            self.alpha_schedule.observe(float(spread))
 
         self.updates += 1
         self.policy.alpha = self.alpha_schedule(self.updates)  # alpha(t) after t updates (the saved policy's)
@@ -246,6 +261,8 @@ class SoftQLearner:
             "act_gen": self.act_gen.get_state(),
             "updates": self.updates,
             "alpha": self.policy.alpha,
+            **({"alpha_ctrl": self.alpha_schedule.state_dict()} if isinstance(self.alpha_schedule, SpreadAlpha)
+               else {}),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -260,3 +277,5 @@ class SoftQLearner:
         self.act_gen.set_state(state["act_gen"])
         self.updates = int(state["updates"])
         self.policy.alpha = float(state["alpha"])
+        if isinstance(self.alpha_schedule, SpreadAlpha):
+            self.alpha_schedule.load_state_dict(state["alpha_ctrl"])

@@ -168,7 +168,9 @@ def train(
                 on_eval(t, learner.policy)
             eval_time += time.perf_counter() - e0
             wall = time.perf_counter() - start
-            result.curve.append({"step": t, "wall_s": wall, "train_wall_s": wall - eval_time, **ev})
+            alpha = getattr(learner.policy, "alpha", None)  # the temperature then (scheduled or adapted)
+            result.curve.append({"step": t, "wall_s": wall, "train_wall_s": wall - eval_time, **ev,
+                                 **({"alpha": float(alpha)} if isinstance(alpha, (int, float)) else {})})
         # 5. checkpoint
         if checkpoint is not None and (
             (cfg.checkpoint_every and t % cfg.checkpoint_every == 0) or t == cfg.steps
@@ -219,7 +221,8 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
     tmp.replace(path)
 
 
-ADDED_CONFIG_FIELDS = {"n_step_correction": "none", "alpha_anneal_start": 0}
+ADDED_CONFIG_FIELDS = {"n_step_correction": "none", "alpha_anneal_start": 0, "alpha_target_spread": 0.0,
+                       "alpha_lr": 3e-4}
 """Learner config fields added after checkpoints were first written, with the value an older run behaved as:
 a checkpoint without the field resumes a run that has it at this value (and is refused at any other)."""
 

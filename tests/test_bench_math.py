@@ -71,6 +71,15 @@ def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
         parse_tasks(["metaworld=mw/push-v3", "metaworld=mw/reach-v3"], ["metaworld"])
 
 
+def test_finetune_bench_refuses_an_unknown_family_before_anything_runs(monkeypatch, tmp_path):
+    import bench.finetune as ft
+
+    monkeypatch.setattr("sys.argv", ["finetune.py", "--families", "metaworld,nope", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown family 'nope'; known: "):
+        ft.main()
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
     import torch
 

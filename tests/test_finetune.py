@@ -348,11 +348,13 @@ def _corrupt_entry(root: Path) -> str:
          "--set alpha_final: use --alpha-start / --alpha-final / --anneal-steps"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_anneal_start=10"],
          "--set alpha_anneal_start: use --alpha-start / --alpha-final / --anneal-steps"),
+        (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_target_spread=0.1"],
+         "--set alpha_target_spread: use --alpha-start / --alpha-final / --anneal-steps"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--noise-samples", "4", "--noise-samples-final", "9"],
          "--noise-samples-final must be in [1, --noise-samples=4]"),
     ],
     ids=["other-spaces", "discrete-task", "corrupt-pt", "corrupt-entry", "unknown", "hidden", "alpha", "set-anneal",
-         "set-anneal-start", "bank"],
+         "set-anneal-start", "set-spread", "bank"],
 )
 def test_cli_refuses_bad_inits_in_one_line_and_writes_nothing(reg, tmp_path, make_init, task, extra, message):
     init = make_init(reg, tmp_path)

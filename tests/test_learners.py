@@ -77,10 +77,11 @@ def test_same_seed_gives_identical_parameters(algo):
     assert not torch.equal(params(a.policy), params(c.policy))
 
 
-@pytest.mark.parametrize("algo", ["sql", "sql-twin", "ddpg"])
+@pytest.mark.parametrize("algo", ["sql", "sql-twin", "sql-spread", "ddpg"])
 def test_train_then_resume_equals_one_long_run(algo, tmp_path):
-    sets = {"sql": TINY_SQL, "sql-twin": [*TINY_SQL, "twin_q=true"], "ddpg": ["hidden=32,32", "batch_size=32"]}[algo]
-    algo = algo.removesuffix("-twin")
+    sets = {"sql": TINY_SQL, "sql-twin": [*TINY_SQL, "twin_q=true"],
+            "sql-spread": [*TINY_SQL, "alpha_target_spread=0.2"], "ddpg": ["hidden=32,32", "batch_size=32"]}[algo]
+    algo = algo.split("-")[0]
     full = train_on_task("multigoal", algo, steps=260, seed=1, overrides=sets, train_overrides=LOOP)
     ck = tmp_path / "ck.pt"
     # 130 steps is mid-episode (horizon 30), so the resume must rebuild the episode state
@@ -191,3 +192,60 @@ def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original
     with pytest.raises(CsqlError, match="config.n_step_correction='none', this run has 'soft'"):
         train_on_task("multigoal", "sql", steps=80, seed=1, overrides=[*TINY_SQL, "n_step_correction=soft"],
                       train_overrides=LOOP, resume=ck)
+
+
+def test_particle_log_spread_is_the_mean_log_std_and_refuses_one_particle():
+    from composable_sql.temperature import particle_log_spread
+
+    parts = torch.tensor([[[0.0, 0.0], [0.2, 0.4]], [[0.1, -0.3], [0.1, 0.3]]])  # [B=2, K=2, D=2]
+    stds = torch.tensor([[0.2, 0.4], [1e-6, 0.6]]) / 2 ** 0.5  # unbiased std of two points: |a - b| / sqrt 2
+    assert float(particle_log_spread(parts)) == pytest.approx(float(stds.clamp_min(1e-6).log().mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="K >= 2"):
+        particle_log_spread(parts[:, :1])
+
+
+def test_spread_alpha_steps_against_the_spread_error_and_settles_where_the_spread_is_on_target():
+    import math
+
+    from composable_sql.temperature import SpreadAlpha
+
+    ctrl = SpreadAlpha(0.3, 0.1, lr=0.01)
+    assert ctrl(123) == pytest.approx(0.3)
+    # Adam's first step is lr * sign(g): too wide (S > log 0.1) lowers alpha, too narrow raises it
+    assert math.log(ctrl.observe(math.log(0.5))) == pytest.approx(math.log(0.3) - 0.01)
+    up = SpreadAlpha(0.3, 0.1, lr=0.01)
+    assert math.log(up.observe(math.log(0.01))) == pytest.approx(math.log(0.3) + 0.01)
+    # a policy whose spread grows with alpha, std = sqrt(alpha): the fixed point is alpha = target^2
+    toy = SpreadAlpha(1.0, 0.1, lr=0.01)
+    for _ in range(5000):
+        toy.observe(0.5 * toy.log_alpha)
+    assert toy(0) == pytest.approx(0.01, rel=0.05)
+    clone = SpreadAlpha(1.0, 0.1, lr=0.01)
+    clone.load_state_dict(toy.state_dict())
+    assert clone.observe(-1.0) == toy.observe(-1.0)
+    low = SpreadAlpha(1e-3, 0.1, lr=0.5, alpha_min=1e-4)
+    for _ in range(100):
+        low.observe(0.0)  # always too wide: alpha stops at its floor
+    assert low(0) == pytest.approx(1e-4)
+    with pytest.raises(ValueError, match="0 < target < 1"):
+        SpreadAlpha(0.3, 1.5)
+
+
+def test_a_spread_target_moves_the_learners_alpha_and_is_refused_beside_an_anneal_or_outside_0_1():
+    from composable_sql.config_docs import validate_config
+    from composable_sql.errors import CsqlError
+
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, alpha_target_spread=0.01, alpha_lr=0.05), "cpu", 0)
+    seen = []
+    for _ in range(5):
+        learner.update({**batch_of(), "obs": torch.randn(2, 2), "act": torch.rand(2, 2) * 2 - 1})
+        seen.append(learner.policy.alpha)
+    # a fresh sampler spreads its particles far wider than 0.01: alpha falls by ~alpha_lr in log per update
+    assert seen == sorted(seen, reverse=True) and seen[0] < 0.5
+    assert np.log(0.5 / seen[-1]) == pytest.approx(5 * 0.05, rel=0.05)
+    with pytest.raises(CsqlError, match="alpha_target_spread=1.0: must be in \\[0, 1\\)"):
+        validate_config(tiny_sql_config(alpha_target_spread=1.0))
+    with pytest.raises(CsqlError, match="alpha_target_spread and alpha_final are two alpha schedules"):
+        validate_config(tiny_sql_config(alpha_target_spread=0.1, alpha_final=0.01, alpha_anneal_steps=5))
+    with pytest.raises(CsqlError, match="alpha_lr=0.0: must be > 0"):
+        validate_config(tiny_sql_config(alpha_lr=0.0))
