@@ -227,7 +227,9 @@ class SoftQLearner:
         s_loss.backward()
         self._clip(self.policy.sampler)
         self.s_opt.step()
-        if isinstance(self.alpha_schedule, SpreadAlpha):  # the dual step on log alpha, from fresh particles
+        # the dual step on log alpha, from K fresh particles after the sampler step (one more sampler pass; the
+        # controller keeps log alpha as a Python float, so on CUDA this is one host sync per update)
+        if isinstance(self.alpha_schedule, SpreadAlpha):
             with torch.no_grad():
                 spread = particle_log_spread(self.policy.sample(batch["obs"], cfg.kernel_particles, self.gen))
             self.alpha_schedule.observe(float(spread))
