@@ -24,11 +24,16 @@ the variant's spaces: same seed, same episode. Episodes end by truncation at 500
   reward in [0, 10]; term ``reward``) with the goal drawn only on the left part of the
   workspace: x in [-0.3, -0.1] (the robot's left: it faces +y), y in [0.6, 0.9],
   z in [0.05, 0.3] (reach-v3's own goals: x in [-0.1, 0.1], y in [0.8, 0.9]).
+- ``mw-reach-point-left`` / ``mw-reach-point-right``: the same reward and success with **one fixed goal**,
+  (-0.2, 0.7, 0.15) / (0.2, 0.7, 0.15) m, on every reset (the puck still varies): Meta-World's
+  single-task setting, and the analog of the paper's fine-tuning targets (one specific direction
+  after "run in any direction"). The hand starts near (0, 0.6, 0.2), so each goal is ~0.23 m away,
+  as far as reach-v3's goals are on average; both lie inside ``mw-explore``'s workspace box W.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +48,8 @@ OUTSIDE_COST = 1.0
 """Penalty per cm outside the workspace box (the speed term is at most ~1.7 cm per step)."""
 LEFT_GOAL_LOW = np.array([-0.3, 0.6, 0.05])
 LEFT_GOAL_HIGH = np.array([-0.1, 0.9, 0.3])
+POINT_GOALS = {"reach-point-left": np.array([-0.2, 0.7, 0.15]), "reach-point-right": np.array([0.2, 0.7, 0.15])}
+"""The fixed goal of each single-goal variant (m)."""
 REACH_GOAL_LOW = np.array([-0.1, 0.8, 0.05])
 REACH_GOAL_HIGH = np.array([0.1, 0.9, 0.3])
 OBJ_LOW = np.array([-0.1, 0.6, 0.02])
@@ -88,16 +95,18 @@ def _reach_variant_class():
 
 
 class MetaWorldVariantEnv(gym.Env):
-    """``mw-explore`` (``variant='explore'``) or ``mw-reach-left`` (``'reach-left'``); see the module docstring."""
+    """``mw-explore`` (``variant='explore'``), ``mw-reach-left`` (``'reach-left'``) or a single-goal reach
+    (``'reach-point-left'``, ``'reach-point-right'``); see the module docstring."""
 
     metadata = {"render_modes": []}
-    VARIANTS = ("explore", "reach-left")
+    VARIANTS = ("explore", "reach-left", *POINT_GOALS)
 
     def __init__(self, variant: str = "explore"):
         if variant not in self.VARIANTS:
             raise ValueError(f"variant must be one of {self.VARIANTS} (got {variant!r})")
         self.variant = variant
-        low, high = (REACH_GOAL_LOW, REACH_GOAL_HIGH) if variant == "explore" else (LEFT_GOAL_LOW, LEFT_GOAL_HIGH)
+        low, high = {"explore": (REACH_GOAL_LOW, REACH_GOAL_HIGH), "reach-left": (LEFT_GOAL_LOW, LEFT_GOAL_HIGH),
+                     **{k: (g, g) for k, g in POINT_GOALS.items()}}[variant]
         self._env = _reach_variant_class()(low, high)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(39,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
@@ -163,3 +172,11 @@ register_task(TaskSpec(
     # reach-v3's reward on a left goal: reach-v3's alpha (0.3, metaworld_tasks.py)
     default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics, **_MW,
 ))
+for _variant, _goal in POINT_GOALS.items():
+    register_task(TaskSpec(
+        name=f"mw-{_variant}", factory=partial(MetaWorldVariantEnv, _variant),
+        description=f"Meta-World reach with one fixed goal at {tuple(float(x) for x in _goal)}, 39-d obs",
+        # mw/reach-v3's learner defaults (5-step TD targets falling to 1 over 30k updates: metaworld_tasks.py)
+        default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics,
+        **{**_MW, "learner_overrides": {**_MW["learner_overrides"], "n_step": 5, "n_step_decay_steps": 30_000}},
+    ))

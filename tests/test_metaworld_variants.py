@@ -1,4 +1,4 @@
-"""mw-explore and mw-reach-left (composable_sql.tasks.metaworld_variants): spaces, seeding, ends, rewards, goals."""
+"""mw-explore, mw-reach-left, mw-reach-point-*: spaces, seeding, ends, rewards, goals (tasks.metaworld_variants)."""
 
 import warnings
 
@@ -11,13 +11,14 @@ from composable_sql.tasks import get_task, make_env
 from composable_sql.tasks.metaworld_variants import (
     LEFT_GOAL_HIGH,
     LEFT_GOAL_LOW,
+    POINT_GOALS,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
     explore_terms,
     outside_distance,
 )
 
-TASKS = ["mw-explore", "mw-reach-left"]
+TASKS = ["mw-explore", "mw-reach-left", "mw-reach-point-left", "mw-reach-point-right"]
 ACTIONS = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
 
 
@@ -47,7 +48,11 @@ def test_reset_seed_reproduces_the_episode_and_picks_the_goal(name):
     a, b, c = trajectory(name, 3), trajectory(name, 3), trajectory(name, 4)
     assert a.dtype == np.float32 and a.shape == (41, 39)
     np.testing.assert_array_equal(a, b)
-    assert not np.allclose(a[0, 36:39], c[0, 36:39])  # another seed, another (observable) goal
+    if name.startswith("mw-reach-point"):  # one fixed goal; another seed moves the puck only
+        np.testing.assert_array_equal(a[0, 36:39], c[0, 36:39])
+        assert not np.allclose(a[0, 4:7], c[0, 4:7])
+    else:
+        assert not np.allclose(a[0, 36:39], c[0, 36:39])  # another seed, another (observable) goal
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -104,6 +109,22 @@ def test_reach_left_success_when_the_hand_reaches_the_goal():
         obs, reward, _, _, info = env.step(np.append(np.clip(delta * 100, -1, 1), 0.0).astype(np.float32))
         success = success or info["success"]
     assert success and reward > 5.0
+
+
+@pytest.mark.parametrize("variant", sorted(POINT_GOALS))
+def test_point_reach_has_one_fixed_observed_goal_that_a_scripted_reach_attains(variant):
+    env = make_env(f"mw-{variant}")
+    for seed in (0, 7, 123):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_allclose(env.unwrapped._env._target_pos, POINT_GOALS[variant], atol=1e-9)
+        np.testing.assert_allclose(obs[36:39], POINT_GOALS[variant], atol=1e-6)
+    assert np.all(POINT_GOALS[variant] >= WORKSPACE_LOW) and np.all(POINT_GOALS[variant] <= WORKSPACE_HIGH)
+    assert 0.2 < np.linalg.norm(POINT_GOALS[variant] - obs[0:3]) < 0.3  # ~0.23 m from the hand's start
+    success, steps = False, 0
+    while not success and steps < 200:  # move the hand straight at the goal
+        obs, reward, _, _, info = env.step(np.append(np.clip((obs[36:39] - obs[0:3]) * 100, -1, 1), 0.0))
+        success, steps = info["success"], steps + 1
+    assert success and steps > 5 and reward > 5.0  # not at the goal from the start; found by moving there
 
 
 def test_outside_distance_is_zero_inside_and_euclidean_outside():
