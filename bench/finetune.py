@@ -143,7 +143,9 @@ def finetune_run(job) -> dict:
         plan = plan_finetune(init_path, task, steps=steps, seed=seed, train_overrides=loop)
         out = run_finetune(plan)
         schedule = plan.schedule.card()
-    curve = [{k: r[k] for k in ("step", "train_wall_s", "success_rate", "mean_return")} for r in out.result.curve]
+    # the task's own evaluation metrics (e.g. final_goal_distance on Meta-World reaches) are kept too
+    curve = [{k: v for k, v in r.items() if k in ("step", "train_wall_s", "success_rate", "mean_return")
+              or (k.startswith("final_") and isinstance(v, (int, float)))} for r in out.result.curve]
     row = {"task": task, "init": init, "seed": seed, "curve": curve, "schedule": schedule,
            "wall_s": round(time.perf_counter() - t0, 1), **curve_stats(curve)}
     print(f"{init:8s} {task:16s} seed {seed}: to-80% {row['steps_to_threshold']} final {row['final_success']:.2f} "
