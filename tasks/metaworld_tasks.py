@@ -33,6 +33,9 @@ from composable_sql.tasks.registry import TaskSpec, register_resolver
 
 MW_PREFIX = "mw/"
 HORIZON = 500
+LEARNER_OVERRIDES = {"target_tau": 0.005, "target_update_interval": 1, "n_step": 5, "n_step_decay_steps": 30_000}
+"""Every mw/<task>'s learner defaults. Polyak targets: on reach-v3 (seed 0, 20k steps) eval return 2414 vs 1895 with
+hard copies every 1000; 5-step TD targets, n down to 1 over the first 30k updates: see the module docstring."""
 
 
 @lru_cache(maxsize=1)
@@ -101,10 +104,7 @@ def _resolve(name: str) -> TaskSpec | None:
         default_alpha=0.3,  # see the module docstring
         default_steps=50_000,
         reward_terms=("reward",),
-        # Polyak targets: on reach-v3 (seed 0, 20k steps) eval return 2414 vs 1895 with hard copies every 1000
-        # 5-step TD targets, n down to 1 over the first 30k updates: see the module docstring
-        learner_overrides={"target_tau": 0.005, "target_update_interval": 1, "n_step": 5,
-                           "n_step_decay_steps": 30_000},
+        learner_overrides=dict(LEARNER_OVERRIDES),
         train_overrides={"eval_every": 10_000, "eval_episodes": 10},
     )
 

@@ -39,6 +39,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from composable_sql.tasks.metaworld_tasks import LEARNER_OVERRIDES as MW_LEARNER_OVERRIDES
 from composable_sql.tasks.registry import TaskSpec, register_task
 
 HORIZON = 500
@@ -52,6 +53,9 @@ POINT_GOALS = {"reach-point-left": np.array([-0.2, 0.7, 0.15]), "reach-point-rig
 """The fixed goal of each single-goal variant (m)."""
 REACH_GOAL_LOW = np.array([-0.1, 0.8, 0.05])
 REACH_GOAL_HIGH = np.array([0.1, 0.9, 0.3])
+GOAL_BOXES = {"explore": (REACH_GOAL_LOW, REACH_GOAL_HIGH), "reach-left": (LEFT_GOAL_LOW, LEFT_GOAL_HIGH),
+              **{name: (goal, goal) for name, goal in POINT_GOALS.items()}}
+"""Each variant's goal box (low, high), m; a single-goal variant's box is its point."""
 OBJ_LOW = np.array([-0.1, 0.6, 0.02])
 OBJ_HIGH = np.array([0.1, 0.7, 0.02])
 
@@ -99,15 +103,13 @@ class MetaWorldVariantEnv(gym.Env):
     (``'reach-point-left'``, ``'reach-point-right'``); see the module docstring."""
 
     metadata = {"render_modes": []}
-    VARIANTS = ("explore", "reach-left", *POINT_GOALS)
+    VARIANTS = tuple(GOAL_BOXES)
 
     def __init__(self, variant: str = "explore"):
         if variant not in self.VARIANTS:
             raise ValueError(f"variant must be one of {self.VARIANTS} (got {variant!r})")
         self.variant = variant
-        low, high = {"explore": (REACH_GOAL_LOW, REACH_GOAL_HIGH), "reach-left": (LEFT_GOAL_LOW, LEFT_GOAL_HIGH),
-                     **{k: (g, g) for k, g in POINT_GOALS.items()}}[variant]
-        self._env = _reach_variant_class()(low, high)
+        self._env = _reach_variant_class()(*GOAL_BOXES[variant])
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(39,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.hand = np.zeros(3)
@@ -176,7 +178,6 @@ for _variant, _goal in POINT_GOALS.items():
     register_task(TaskSpec(
         name=f"mw-{_variant}", factory=partial(MetaWorldVariantEnv, _variant),
         description=f"Meta-World reach with one fixed goal at {tuple(float(x) for x in _goal)}, 39-d obs",
-        # mw/reach-v3's learner defaults (5-step TD targets falling to 1 over 30k updates: metaworld_tasks.py)
         default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics,
-        **{**_MW, "learner_overrides": {**_MW["learner_overrides"], "n_step": 5, "n_step_decay_steps": 30_000}},
+        **{**_MW, "learner_overrides": dict(MW_LEARNER_OVERRIDES)},  # mw/reach-v3's: 5-step targets falling to 1
     ))
