@@ -126,8 +126,20 @@ def parse_tasks(items: list[str], families: list[str]) -> dict[str, tuple[str, .
     return out
 
 
+def check_sets(sets: list[str], tasks: list[str]) -> None:
+    """Exit with one line if a ``--set`` value is not a valid soft-Q or loop setting on one of the tasks."""
+    from composable_sql.algos import prepare
+    from composable_sql.errors import CsqlError
+
+    for task in tasks if sets else ():
+        try:
+            prepare(task, "sql", overrides=sets)
+        except CsqlError as e:
+            sys.exit(f"error: --set: {e}")
+
+
 def finetune_run(job) -> dict:
-    task, init, seed, steps, every, episodes, threads, init_path = job
+    task, init, seed, steps, every, episodes, threads, init_path, sets = job
     import torch
 
     torch.set_num_threads(threads)
@@ -137,10 +149,10 @@ def finetune_run(job) -> dict:
     loop = {"eval_every": every, "eval_episodes": episodes}
     t0 = time.perf_counter()
     if init == "scratch":
-        out = train_on_task(task, "sql", steps=steps, seed=seed, train_overrides=loop)
+        out = train_on_task(task, "sql", steps=steps, seed=seed, overrides=list(sets), train_overrides=loop)
         schedule = None
     else:
-        plan = plan_finetune(init_path, task, steps=steps, seed=seed, train_overrides=loop)
+        plan = plan_finetune(init_path, task, steps=steps, seed=seed, overrides=list(sets), train_overrides=loop)
         out = run_finetune(plan)
         schedule = plan.schedule.card()
     # the task's own evaluation metrics (e.g. final_goal_distance on Meta-World reaches) are kept too
@@ -260,6 +272,9 @@ def main() -> None:
                     help="fine-tune on these tasks instead of the family's defaults (repeat per family), e.g. "
                          "metaworld=mw/drawer-close-v3,mw/button-press-topdown-v3")
     ap.add_argument("--eval-episodes", type=int, default=10)
+    ap.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE",
+                    help="a learner setting for every fine-tuning and scratch run (not the pretraining), as csql's "
+                         "--set, e.g. reward_center=0.001")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="folder for the pretrained policies (default: a temp folder)")
@@ -282,6 +297,7 @@ def main() -> None:
     if unknown:
         sys.exit(f"error: unknown family {unknown[0]!r}; known: {', '.join(FAMILIES)}")
     targets = {f: FAMILIES[f]["tasks"] for f in families} | parse_tasks(args.tasks, families)
+    check_sets(args.sets, [t for f in families for t in targets[f]])
     folder = args.out or tempfile.mkdtemp(prefix="csql-finetune-")
     done_pre, done_runs = read_partial(args.resume) if args.resume else ([], [])
     t0 = time.perf_counter()
@@ -297,7 +313,7 @@ def main() -> None:
                 for task in targets[f]:
                     for init, algo in FAMILIES[f]["inits"]:
                         jobs.append((task, init, seed, steps[f], every[f], args.eval_episodes, args.threads,
-                                     paths.get((f, algo))))
+                                     paths.get((f, algo)), tuple(args.sets)))
         finished = {(r["task"], r["init"], r["seed"]) for r in done_runs}
         wanted = {(j[0], j[1], j[2]) for j in jobs}
         runs = [r for r in done_runs if (r["task"], r["init"], r["seed"]) in wanted]

@@ -122,6 +122,8 @@ def validate_config(cfg) -> None:
             _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
         elif key == "alpha_target_spread":
             _check(0 <= value < 1, key, value, "in [0, 1) (0: off)")
+        elif key == "reward_center":
+            _check(0 <= value <= 1, key, value, "in [0, 1] (0: off)")
     # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
     final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
     if final > 0 and steps < 1:

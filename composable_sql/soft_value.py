@@ -99,6 +99,24 @@ def soft_bellman_target(
     return reward + gamma * (1.0 - terminated) * next_value
 
 
+def centered_return(reward: Tensor, discount: Tensor | float, gamma: float, reward_mean: float) -> Tensor:
+    """Reward centering (Naik et al. 2024): R^(m) - r_bar sum_{k<m} gamma^k = R^(m) - r_bar (1 - gamma^m) / (1 - gamma).
+
+    ``reward`` [B] is the m-step return sum_{k<m} gamma^k r_{t+k} (m = 1: r_t) and ``discount`` gamma^m per row (or
+    the float gamma for 1-step rows). Subtracting a constant r_bar from every reward shifts the soft Q by
+    -r_bar / (1 - gamma) and leaves the optimal policy unchanged when no state is terminal (time-limit truncation only);
+    with terminal states it changes the task (ending early pays r_bar / (1 - gamma) more).
+    """
+    steps = (1.0 - discount) / (1.0 - gamma)  # sum_{k<m} gamma^k
+    return reward - reward_mean * steps
+
+
+def batch_reward_mean(reward: Tensor, discount: Tensor | float, gamma: float) -> float:
+    """Mean per-step reward of a batch of m-step returns: mean_i R_i / sum_{k<m_i} gamma^k (1-step rows: mean r)."""
+    steps = (1.0 - discount) / (1.0 - gamma)
+    return float((reward / steps).mean())
+
+
 def soft_path_correction(v_mid: Tensor, q_mid: Tensor, discount_mid: Tensor) -> Tensor:
     """The soft n-step return's correction: sum_{0<k<m} gamma^k (V(s_k) - Q(s_k, a_k)).
 

@@ -17,7 +17,13 @@ from composable_sql.networks import QNetwork, soft_update
 from composable_sql.networks import fused_adam_ok as _fused
 from composable_sql.policy import EnergyPolicy, propose_actions
 from composable_sql.seeding import seeded
-from composable_sql.soft_value import soft_bellman_target, soft_path_correction, soft_value_importance
+from composable_sql.soft_value import (
+    batch_reward_mean,
+    centered_return,
+    soft_bellman_target,
+    soft_path_correction,
+    soft_value_importance,
+)
 from composable_sql.svgd import energy_sampler_loss
 from composable_sql.temperature import FixedAlpha, LogLinearAlpha, SpreadAlpha, particle_log_spread
 
@@ -84,6 +90,11 @@ class SQLConfig:
     (``soft_value.soft_path_correction``); costs a soft value at every inner state (~n x the target's work)."""
     n_step_decay_steps: int = 0
     """0: n stays n_step. > 0: n falls linearly from n_step to 1 over this many gradient steps (rounded)."""
+    reward_center: float = 0.0
+    """0: off. > 0: reward centering (Naik et al. 2024): the TD target's rewards are r - r_bar, r_bar a running mean
+    of the replayed per-step rewards, r_bar <- r_bar + beta (batch mean - r_bar) with beta = this value (first batch:
+    r_bar = its mean). Q then learns Q - r_bar / (1 - gamma); the optimal policy is unchanged on tasks without terminal
+    states (``soft_value.centered_return``)."""
 
 
 def n_step_at(n: int, decay_steps: int, t: int) -> int:
@@ -136,6 +147,7 @@ class SoftQLearner:
         else:
             self.alpha_schedule = FixedAlpha(cfg.alpha)
         self.updates = 0
+        self.reward_mean: float | None = None  # r_bar of reward centering (None until the first batch, or off)
 
     @property
     def alpha(self) -> float:
@@ -168,16 +180,27 @@ class SoftQLearner:
         """
         cfg = self.cfg
         with torch.no_grad():
+            rew = self._centered(batch)
             if "mid_obs" not in batch:
                 v_next = self._target_value(batch["next_obs"])
-                return soft_bellman_target(batch["rew"], batch["terminated"], v_next, batch.get("discount", cfg.gamma))
+                return soft_bellman_target(rew, batch["terminated"], v_next, batch.get("discount", cfg.gamma))
             b, k, s_dim = batch["mid_obs"].shape
             mid_obs = batch["mid_obs"].reshape(b * k, s_dim)
             v = self._target_value(torch.cat([batch["next_obs"], mid_obs]))  # one pass: s_{t+m}, then s_{t+1..t+n-1}
             v_next, v_mid = v[:b], v[b:].reshape(b, k)
             q_mid = self._target_q(mid_obs, batch["mid_act"].reshape(b * k, -1)).reshape(b, k)
-            rew = batch["rew"] + soft_path_correction(v_mid, q_mid, batch["mid_discount"])
+            rew = rew + soft_path_correction(v_mid, q_mid, batch["mid_discount"])
             return soft_bellman_target(rew, batch["terminated"], v_next, batch["discount"])
+
+    def _centered(self, batch: dict[str, Tensor]) -> Tensor:
+        """The batch's (m-step) rewards, minus r_bar sum_{k<m} gamma^k with reward centering on (r_bar updated here)."""
+        beta, gamma = self.cfg.reward_center, self.cfg.gamma
+        if beta <= 0:
+            return batch["rew"]
+        disc = batch.get("discount", gamma)
+        mean = batch_reward_mean(batch["rew"], disc, gamma)  # one host sync per update (CUDA)
+        self.reward_mean = mean if self.reward_mean is None else self.reward_mean + beta * (mean - self.reward_mean)
+        return centered_return(batch["rew"], disc, gamma, self.reward_mean)
 
     def _target_q(self, obs: Tensor, acts: Tensor) -> Tensor:
         """Q'(s, a) of the target net(s), the min of the two with twin_q: acts [B, M, A] -> [B, M], [B, A] -> [B]."""
@@ -263,6 +286,7 @@ class SoftQLearner:
             "act_gen": self.act_gen.get_state(),
             "updates": self.updates,
             "alpha": self.policy.alpha,
+            **({} if self.reward_mean is None else {"reward_mean": self.reward_mean}),
             **({"alpha_ctrl": self.alpha_schedule.state_dict()} if isinstance(self.alpha_schedule, SpreadAlpha)
                else {}),
         }
@@ -279,5 +303,6 @@ class SoftQLearner:
         self.act_gen.set_state(state["act_gen"])
         self.updates = int(state["updates"])
         self.policy.alpha = float(state["alpha"])
+        self.reward_mean = state.get("reward_mean")
         if isinstance(self.alpha_schedule, SpreadAlpha):
             self.alpha_schedule.load_state_dict(state["alpha_ctrl"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.explore_paths import direction_concentration
-from bench.finetune import curve_stats, parse_tasks, read_partial, summarize
+from bench.finetune import check_sets, curve_stats, parse_tasks, read_partial, summarize
 
 
 def test_concentration_is_one_for_a_single_direction_and_near_zero_for_opposite_pairs():
@@ -236,3 +236,11 @@ def test_swimmer_merge_refuses_a_repeated_seed_and_other_settings(monkeypatch, t
         bs.merged_runs(["a", "c"])
     with pytest.raises(ValueError, match="no .*d.json"):
         bs.merged_runs(["a", "d"])
+
+
+def test_finetune_bench_refuses_a_bad_set_before_any_run():
+    check_sets([], ["reach-right"])
+    check_sets(["reward_center=0.001"], ["reach-right"])
+    for bad, why in (("reward_center=-1", "reward_center=-1.0: must be in"), ("no_such=1", "no_such")):
+        with pytest.raises(SystemExit, match=why):
+            check_sets([bad], ["reach-right"])

@@ -258,3 +258,35 @@ def test_soft_correction_trains_end_to_end_and_is_validated():
     assert not SoftQLearner(2, 2, tiny_sql_config(n_step=1, n_step_correction="soft"), "cpu", 0).wants_path
     with pytest.raises(CsqlError, match="n_step_correction='tree': must be 'none' or 'soft'"):
         validate_config(apply_overrides(tiny_sql_config(), strings=["n_step_correction=tree"]))
+
+
+def test_reward_centering_subtracts_the_running_mean_per_step_of_the_window():
+    from composable_sql.soft_value import batch_reward_mean, centered_return
+
+    gamma = 0.9
+    rew = torch.tensor([3.0, 3.0 + 0.9 * 3.0, 1.0])  # 1-, 2- and 1-step returns of rewards 3, 3 and 1
+    disc = torch.tensor([0.9, 0.81, 0.9])
+    assert batch_reward_mean(rew, disc, gamma) == pytest.approx((3 + 3 + 1) / 3)
+    assert centered_return(rew, disc, gamma, 2.0).tolist() == pytest.approx([1.0, 1.0 + 0.9, -1.0])
+    # the learner: r_bar starts at the first batch's mean, then moves beta of the way to each batch's mean
+    learner = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=gamma, reward_center=0.5), "cpu", 0)
+    plain = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=gamma), "cpu", 0)
+    b = {"obs": torch.zeros(3, 2), "act": torch.zeros(3, 2), "rew": rew, "discount": disc,
+         "next_obs": torch.ones(3, 2), "terminated": torch.zeros(3), "truncated": torch.zeros(3)}
+    for lr in (learner, plain):
+        lr.gen.manual_seed(5)
+    y, y0 = learner.td_target(b), plain.td_target(b)
+    r_bar = 7 / 3
+    assert learner.reward_mean == pytest.approx(r_bar) and plain.reward_mean is None
+    assert (y0 - y).tolist() == pytest.approx((r_bar * torch.tensor([1.0, 1.9, 1.0])).tolist(), rel=1e-5)
+    learner.td_target({**b, "rew": rew + 2.0 * torch.tensor([1.0, 1.9, 1.0])})  # batch mean 7/3 + 2
+    assert learner.reward_mean == pytest.approx(r_bar + 0.5 * 2.0)
+    state = learner.state_dict()
+    fresh = SoftQLearner(2, 2, tiny_sql_config(alpha=0.5, gamma=gamma, reward_center=0.5), "cpu", 0)
+    fresh.load_state_dict(state)
+    assert fresh.reward_mean == pytest.approx(learner.reward_mean)  # a resumed run keeps r_bar
+
+
+def test_reward_centering_is_validated():
+    with pytest.raises(CsqlError, match="reward_center=-0.1: must be in"):
+        validate_config(apply_overrides(tiny_sql_config(), None, ["reward_center=-0.1"]))
