@@ -290,3 +290,13 @@ def test_reward_centering_subtracts_the_running_mean_per_step_of_the_window():
 def test_reward_centering_is_validated():
     with pytest.raises(CsqlError, match="reward_center=-0.1: must be in"):
         validate_config(apply_overrides(tiny_sql_config(), None, ["reward_center=-0.1"]))
+
+
+def test_reward_centered_training_runs_with_n_step_targets_and_changes_the_networks():
+    loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
+    a = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"], train_overrides=loop)
+    b = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3", "reward_center=0.01"],
+                      train_overrides=loop)
+    pa = torch.cat([p.detach().flatten() for p in a.policy.parameters()])
+    pb = torch.cat([p.detach().flatten() for p in b.policy.parameters()])
+    assert torch.isfinite(pb).all() and not torch.equal(pa, pb)
