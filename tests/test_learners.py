@@ -184,13 +184,16 @@ def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original
     train_on_task("multigoal", "sql", steps=60, seed=1, overrides=TINY_SQL, train_overrides=LOOP, checkpoint=ck)
     state = torch.load(ck, weights_only=True)
     meta = json.loads(state["meta"])
-    del meta["config"]["n_step_correction"]
+    del meta["config"]["n_step_correction"], meta["config"]["reward_center"]
     state["meta"] = json.dumps(meta)
     torch.save(state, ck)
     out = train_on_task("multigoal", "sql", steps=80, seed=1, overrides=TINY_SQL, train_overrides=LOOP, resume=ck)
     assert out.result.steps == 80
     with pytest.raises(CsqlError, match="config.n_step_correction='none', this run has 'soft'"):
         train_on_task("multigoal", "sql", steps=80, seed=1, overrides=[*TINY_SQL, "n_step_correction=soft"],
+                      train_overrides=LOOP, resume=ck)
+    with pytest.raises(CsqlError, match="config.reward_center=0.0, this run has 0.01"):
+        train_on_task("multigoal", "sql", steps=80, seed=1, overrides=[*TINY_SQL, "reward_center=0.01"],
                       train_overrides=LOOP, resume=ck)
 
 
