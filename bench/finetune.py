@@ -131,6 +131,8 @@ def check_sets(sets: list[str], tasks: list[str]) -> None:
     from composable_sql.algos import prepare
     from composable_sql.errors import CsqlError
 
+    if any(o.split("=", 1)[0].strip().replace("-", "_") == "hidden" for o in sets):
+        sys.exit("error: --set hidden: the networks come from the init and cannot be resized when fine-tuning")
     for task in tasks if sets else ():
         try:
             prepare(task, "sql", overrides=sets)

@@ -105,16 +105,19 @@ def centered_return(reward: Tensor, discount: Tensor | float, gamma: float, rewa
     ``reward`` [B] is the m-step return sum_{k<m} gamma^k r_{t+k} (m = 1: r_t) and ``discount`` gamma^m per row (or
     the float gamma for 1-step rows). Subtracting a constant r_bar from every reward shifts the soft Q by
     -r_bar / (1 - gamma) and leaves the optimal policy unchanged when no state is terminal (time-limit truncation only);
-    with terminal states it changes the task (ending early pays r_bar / (1 - gamma) more).
+    with terminal states it changes the task (ending early gains up to r_bar / (1 - gamma) against going on).
     """
-    steps = (1.0 - discount) / (1.0 - gamma)  # sum_{k<m} gamma^k
-    return reward - reward_mean * steps
+    return reward - reward_mean * discounted_steps(discount, gamma)
 
 
 def batch_reward_mean(reward: Tensor, discount: Tensor | float, gamma: float) -> float:
     """Mean per-step reward of a batch of m-step returns: mean_i R_i / sum_{k<m_i} gamma^k (1-step rows: mean r)."""
-    steps = (1.0 - discount) / (1.0 - gamma)
-    return float((reward / steps).mean())
+    return float((reward / discounted_steps(discount, gamma)).mean())
+
+
+def discounted_steps(discount: Tensor | float, gamma: float) -> Tensor | float:
+    """sum_{k<m} gamma^k = (1 - gamma^m) / (1 - gamma), from ``discount`` = gamma^m (gamma < 1)."""
+    return (1.0 - discount) / (1.0 - gamma)
 
 
 def soft_path_correction(v_mid: Tensor, q_mid: Tensor, discount_mid: Tensor) -> Tensor:

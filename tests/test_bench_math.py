@@ -241,6 +241,7 @@ def test_swimmer_merge_refuses_a_repeated_seed_and_other_settings(monkeypatch, t
 def test_finetune_bench_refuses_a_bad_set_before_any_run():
     check_sets([], ["reach-right"])
     check_sets(["reward_center=0.001"], ["reach-right"])
-    for bad, why in (("reward_center=-1", "reward_center=-1.0: must be in"), ("no_such=1", "no_such")):
+    for bad, why in (("reward_center=-1", "reward_center=-1.0: must be in"), ("no_such=1", "no_such"),
+                     ("hidden=64,64", "--set hidden: the networks come from the init")):
         with pytest.raises(SystemExit, match=why):
             check_sets([bad], ["reach-right"])
