@@ -30,6 +30,9 @@ class TrainOutput:
     train_config: TrainConfig
     replay_transitions: dict[str, np.ndarray] | None = None
     """A bounded sample of (obs, act, next_obs, terminated), for the composition bounds."""
+    reward_mean: float | None = None
+    """r_bar of reward centering at the end (None when centering is off): the policy's Q and soft values are
+    those of the reward r - r_bar, i.e. the uncentered ones minus r_bar / (1 - gamma) (``centered_return``)."""
 
 
 TrainFn = Callable[..., TrainOutput]
@@ -94,7 +97,7 @@ def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress
     )
     states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
     transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
-    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions)
+    return TrainOutput(learner.policy, result, states, cfg, tcfg, transitions, getattr(learner, "reward_mean", None))
 
 
 def _continuous_train(

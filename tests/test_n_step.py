@@ -7,10 +7,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from composable_sql.algos import train_on_task
+from composable_sql.cards import trained_card
 from composable_sql.config_docs import apply_overrides, validate_config
 from composable_sql.errors import CsqlError
 from composable_sql.replay import ReplayBuffer
 from composable_sql.sql import SoftQLearner
+from composable_sql.tasks import get_task, make_env
 from tests.helpers import TINY_SQL, tiny_sql_config
 
 
@@ -300,3 +302,8 @@ def test_reward_centered_training_runs_with_n_step_targets_and_changes_the_netwo
     pa = torch.cat([p.detach().flatten() for p in a.policy.parameters()])
     pb = torch.cat([p.detach().flatten() for p in b.policy.parameters()])
     assert torch.isfinite(pb).all() and not torch.equal(pa, pb)
+    # r_bar reaches the card of a centered policy (and only of one), so its Q offset r_bar / (1 - gamma) is readable
+    spec, env = get_task("multigoal"), make_env("multigoal")
+    assert a.reward_mean is None and "reward_mean" not in trained_card(spec, env, a, "sql", "c")
+    assert isinstance(b.reward_mean, float) and np.isfinite(b.reward_mean) and b.reward_mean != 0.0
+    assert trained_card(spec, env, b, "sql", "c")["reward_mean"] == b.reward_mean
