@@ -29,5 +29,5 @@ def trained_card(spec, env, out, algo: str, command: str, kind: str = "trained")
         "train_steps": out.result.steps,
         "train_wall_s": round(out.result.wall_s, 3),
         "parents": [],
-        **({} if getattr(out, "reward_mean", None) is None else {"reward_mean": out.reward_mean}),
+        **({} if out.reward_mean is None else {"reward_mean": out.reward_mean}),
     }
