@@ -244,9 +244,13 @@ def plot(runs: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(r["task"] for r in runs))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.8), squeeze=False)
+    cols = min(len(tasks), 4)  # a grid of at most 4 panels a row, so a merged file stays readable
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.8 * rows), squeeze=False)
     colors = {"maxent": "tab:blue", "ddpg": "tab:red", "composed": "tab:green", "scratch": "tab:gray"}
-    for ax, task in zip(axes[0], tasks, strict=True):
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat, tasks, strict=False):
         for r in (r for r in runs if r["task"] == task):
             ax.plot([c["step"] for c in r["curve"]], [c["success_rate"] for c in r["curve"]], color=colors[r["init"]],
                     alpha=0.8, marker="o", ms=2, label=r["init"] + " init" if r["seed"] == 0 else None)
