@@ -207,7 +207,9 @@ def renyi_half_importance(
     batch = obs.shape[0]
     actions = sample_uniform_actions(batch, n_samples, action_dim, generator, obs.device)  # [B, M, A]
     val1, val2 = q1(obs, actions), q2(obs, actions)
-    assert val1.shape == (batch, n_samples) and val2.shape == (batch, n_samples), (val1.shape, val2.shape)
+    if val1.shape != (batch, n_samples) or val2.shape != (batch, n_samples):
+        raise ValueError(f"q1 and q2 must return [B, M] = {(batch, n_samples)}; got {tuple(val1.shape)} and "
+                         f"{tuple(val2.shape)}")
     log_q = uniform_log_prob(action_dim)
     v1 = soft_value_importance(val1, alpha, log_q)
     v2 = soft_value_importance(val2, alpha, log_q)

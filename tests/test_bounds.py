@@ -312,6 +312,6 @@ def test_importance_sampled_renyi_half_checks_q_output_shape() -> None:
     def bad_q(obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return actions.sum(-1).flatten()
 
-    with pytest.raises(AssertionError):
+    with pytest.raises(ValueError, match=r"q1 and q2 must return \[B, M\] = \(2, 8\); got \(16,\)"):
         renyi_half_importance(bad_q, bad_q, torch.zeros(2, 1), 1.0, 1, torch.Generator(), n_samples=8)
 

@@ -35,7 +35,7 @@ def test_eval_json_has_the_promised_keys(trained):
     m = json.loads(res.stdout)
     for key in ("episodes", "mean_return", "success_rate", "goals_reached", "goal_counts"):
         assert key in m
-    assert m["episodes"] == 5 and sum(m["goal_counts"].values()) <= 5
+    assert m["episodes"] == 5 and sum(m["goal_counts"].values()) == round(m["success_rate"] * 5), m
 
 
 def test_plot_writes_a_png(trained, tmp_path):
@@ -70,7 +70,7 @@ def test_help_works_for_every_command(cmd):
         (["train", "--algo", "ppo"], "unknown algo 'ppo'"),
         (["train", "--set", "bogus=1"], "--set bogus: unknown field"),
         (["train", "--set", "batch_size=abc"], "expected int"),
-        (["train", "--device", "cuda:7"], "cuda"),
+        (["train", "--device", "cuda:7"], "--device cuda"),
         (["eval", "/no/such/policy"], "no policy folder at /no/such/policy"),
         (["plot", "/no/such/policy"], "no policy folder"),
         (["train", "--resume", "/no/such.pt"], "no checkpoint at /no/such.pt"),
@@ -219,7 +219,8 @@ def test_maze_option_loads_a_users_maze_file(tmp_path):
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["eval", str(out), "--maze", str(maze), "--episodes", "3", "--json"])
     assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["episodes"] == 3
+    m = json.loads(res.stdout)
+    assert m["episodes"] == 3 and m["success_rate"] == 1.0 and m["mean_length"] == 2.0, m  # the 2-step path
     res = runner.invoke(app, ["solve", "--maze", str(tmp_path / "missing.txt")])
     assert res.exit_code == 1 and res.stderr.strip() == f"error: no maze file at {tmp_path / 'missing.txt'}"
 

@@ -279,4 +279,5 @@ def test_a_policy_trained_on_ant_any_runs_on_ant_umaze(tmp_path):
     res = runner.invoke(app, ["eval", str(out), "--task", "ant-umaze", "--episodes", "1", "--json"])
     assert res.exit_code == 0, res.output
     metrics = json.loads(res.stdout)
-    assert 1 <= metrics["mean_length"] <= 1000 and "final_goal_distance" in metrics
+    assert 1 <= metrics["mean_length"] <= 1000  # the ant may fall (terminated) before the horizon
+    assert 0 < metrics["final_goal_distance"] < 100, metrics  # a real distance on the U maze (metres)

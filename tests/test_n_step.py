@@ -103,7 +103,9 @@ def test_n_step_must_be_positive():
         validate_config(apply_overrides(tiny_sql_config(), strings=["n_step=0"]))
 
 
-def test_n_step_training_runs_and_differs_from_one_step():
+def test_n_step_training_runs_end_to_end_and_takes_another_path_than_one_step():
+    """Wiring only (the loop passes n to the replay and the learner uses the window); the n-step target values
+    themselves are checked against hand-computed returns above."""
     loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
     a = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=TINY_SQL, train_overrides=loop)
     b = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"], train_overrides=loop)
@@ -248,7 +250,8 @@ def test_learner_soft_target_adds_the_inner_entropy_terms(twin):
     assert y[1].item() == pytest.approx(3.0 + gamma * ent, rel=1e-5)  # terminated: no bootstrap, inner terms stay
 
 
-def test_soft_correction_trains_end_to_end_and_is_validated():
+def test_soft_correction_runs_end_to_end_and_is_validated():
+    """Wiring only; the soft correction's values are checked against the fixed point above."""
     loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
     plain = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"],
                           train_overrides=loop)
@@ -294,7 +297,7 @@ def test_reward_centering_is_validated():
         validate_config(apply_overrides(tiny_sql_config(), None, ["reward_center=-0.1"]))
 
 
-def test_reward_centered_training_runs_with_n_step_targets_and_changes_the_networks():
+def test_reward_centered_training_runs_with_n_step_targets_and_reaches_the_card():
     loop = {"warmup_steps": 50, "learning_starts": 50, "eval_every": 0, "eval_episodes": 2}
     a = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3"], train_overrides=loop)
     b = train_on_task("multigoal", "sql", steps=150, seed=0, overrides=[*TINY_SQL, "n_step=3", "reward_center=0.01"],

@@ -347,12 +347,15 @@ LOOPER = """
 """
 
 
-def test_sigkill_at_a_random_moment_of_a_save_loop_leaves_only_whole_entries(tmp_path):
+@pytest.mark.parametrize("delay", [0.07, 0.29])
+def test_sigkill_at_a_random_moment_of_a_save_loop_leaves_only_whole_entries(tmp_path, delay):
+    """Killed ``delay`` s after the first save (fixed delays, so a failure names its case; where in a save the kill
+    lands still depends on scheduling, which is the point)."""
     root = tmp_path / "reg"
     proc = _child(tmp_path, LOOPER.format(root=str(root)))
     try:
         assert proc.stdout.readline().strip() == "1", proc.stderr.read()[-800:]
-        time.sleep(float(np.random.default_rng().uniform(0.05, 0.4)))
+        time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=20)
     finally:
