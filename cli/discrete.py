@@ -55,8 +55,10 @@ def solve(
         raise CsqlError(f"--gamma must be in [0, 1) (got {gamma})")
     if output is not None and output.suffix.lower() not in (".json", ".png", ""):
         raise CsqlError(f"-o must name a .json file, a .png file or a policy folder (got {output})")
-    if output is not None and output.suffix == "" and output.exists() and not overwrite:
-        raise CsqlError(f"{output} already exists; choose another -o or pass --overwrite")
+    if output is not None and output.suffix == "":
+        from composable_sql.policy_io import check_policy_out
+
+        check_policy_out(output, overwrite, "-o")
     if output is not None:
         from composable_sql.cli.checks import check_new_file, check_writable
 

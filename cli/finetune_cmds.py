@@ -54,6 +54,7 @@ def finetune(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
     checkpoint: Annotated[Path | None, typer.Option(help="Write a resumable checkpoint here.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Env steps between checkpoints (0: at the end).")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --checkpoint file.")] = False,
     resume: Annotated[Path | None, typer.Option(
         help="Resume from this checkpoint (same init, task and flags; to --steps in total).")] = None,
     record_every: Annotated[int, typer.Option(
@@ -73,7 +74,7 @@ def finetune(
             raise CsqlError(f"--{name} must be >= {low} (got {val})")
     if resume is not None and not resume.is_file():
         raise CsqlError(f"no checkpoint at {resume}")
-    _check_checkpoint(checkpoint, checkpoint_every)
+    _check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
     check_seed(seed)
     if entry_name is not None and not entry_name.strip():
         raise CsqlError("--name must not be empty")

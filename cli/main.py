@@ -58,6 +58,8 @@ def _task_name(task: str | None, maze: Path | None, default: str | None = "multi
     """--maze FILE stands for --task maze:FILE (so the two are not given together)."""
     from composable_sql.tasks.maze import task_with_maze
 
+    if task is not None and not task.strip():
+        raise CsqlError("--task must not be empty (see `csql tasks`)")
     if maze is not None and task is not None and task != default:
         raise CsqlError(f"give --task or --maze, not both (--task {task}, --maze {maze})")
     return task_with_maze(task or default, maze) if maze is not None else (task or default)
@@ -107,7 +109,9 @@ def train(
     out: Annotated[
         Path | None, typer.Option(help="Write a plain policy folder here instead of a registry entry.")
     ] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out folder.")] = False,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace an existing --out policy folder or --checkpoint file.")
+    ] = False,
     entry_name: Annotated[
         str | None, typer.Option("--name", help="Registry entry name (default: the task name).")
     ] = None,
@@ -162,9 +166,11 @@ def train(
             raise CsqlError(f"--{name.replace('_', '-')} must be >= 0 (got {val})")
     if resume is not None and not resume.is_file():
         raise CsqlError(f"no checkpoint at {resume}")
-    _check_checkpoint(checkpoint, checkpoint_every)
-    if out is not None and out.exists() and not overwrite:
-        raise CsqlError(f"{out} already exists; choose another --out or pass --overwrite")
+    _check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
+    if out is not None:
+        from composable_sql.policy_io import check_policy_out
+
+        check_policy_out(out, overwrite)
     if entry_name is not None and not entry_name.strip():
         raise CsqlError("--name must not be empty")
     reg = None
@@ -173,6 +179,9 @@ def train(
 
         reg = check_registry_root(registry, write=True)
         entry_name = validate_name(entry_name) if entry_name else entry_name_for_task(task)
+        if (reg.root / entry_name).exists() and not (reg.root / entry_name).is_dir():
+            raise CsqlError(f"{reg.root / entry_name} is a file, so no entry {entry_name!r} can be saved there; "
+                            "choose another --name")
     elif entry_name is not None or registry is not None:
         raise CsqlError("--name and --registry make a registry entry; they do not apply with --out")
     else:
@@ -214,14 +223,20 @@ def train(
                       soft_wrap=True)
 
 
-def _check_checkpoint(checkpoint: Path | None, every: int | None) -> None:
-    """--checkpoint FILE must be writable now (not at the first save, after part of the run)."""
+def _check_checkpoint(checkpoint: Path | None, every: int | None, resume: Path | None = None,
+                      overwrite: bool = False) -> None:
+    """--checkpoint FILE must be writable now (not at the first save, after part of the run), and an existing file
+    is replaced only when it is the --resume file or with --overwrite (a typo never replaces another file)."""
     if checkpoint is None:
         if every:
             raise CsqlError("--checkpoint-every needs --checkpoint FILE")
         return
     if checkpoint.is_dir():
         raise CsqlError(f"--checkpoint {checkpoint} is a folder; give a file name")
+    same_as_resume = resume is not None and checkpoint.exists() and checkpoint.resolve() == resume.resolve()
+    if checkpoint.exists() and not (same_as_resume or overwrite):
+        raise CsqlError(f"--checkpoint {checkpoint} already exists; --resume it (with the same --checkpoint), "
+                        "choose another file, or pass --overwrite")
     from composable_sql.cli.checks import check_writable
 
     check_writable(checkpoint, "--checkpoint")  # the save creates missing folders: the nearest existing one counts
@@ -276,10 +291,14 @@ def _print_metrics(metrics: dict, title: str) -> None:
 
 
 # --------------------------------------------------------------------------- eval
+MAX_GREEDY = 4096
+"""Best-of-N candidates per step: more is memory (N x batch rows through the Q-network), not a better choice."""
+
+
 def _check_greedy_flag(greedy: int, deterministic: bool) -> None:
     """--greedy N: N >= 0, and not together with --deterministic (each picks the action its own way)."""
-    if greedy < 0:
-        raise CsqlError(f"--greedy must be >= 0 (got {greedy})")
+    if not 0 <= greedy <= MAX_GREEDY:
+        raise CsqlError(f"--greedy must be between 0 and {MAX_GREEDY} candidate actions (got {greedy})")
     if greedy and deterministic:
         raise CsqlError("choose one of --greedy and --deterministic")
 
@@ -330,7 +349,9 @@ def eval_cmd(
     metrics = summarize(rollout(policy, env, episodes, seed, deterministic, greedy=greedy), spec.metrics)
     metrics = {"task": task, "policy": str(path), **metrics}
     if as_json:
-        typer.echo(json.dumps(metrics))
+        from composable_sql.policy_io import strict_json
+
+        typer.echo(strict_json(metrics))
     else:
         _print_metrics(metrics, f"{path} on {task}")
 

@@ -168,6 +168,8 @@ def export_cmd(
 
     reg = _registry(registry)
     card = reg.show(ref)
+    if output.is_dir():
+        raise CsqlError(f"-o {output} is a folder; give a .pt file name")
     check_writable(output, "-o")
     path = reg.export(ref, output, overwrite=overwrite)
     out_console.print(f"wrote {path} ({card['name']}@{card['version']}, {_size(path.stat().st_size)})",

@@ -85,6 +85,8 @@ def rollout(
     path = rrd if rrd is not None else default_recording_path(label, task, seed)
     if path.exists() and not overwrite:
         raise CsqlError(f"{path} already exists; choose another --rrd or pass --overwrite")
+    if rrd is None:
+        check_writable(path, "default recording")  # e.g. a file named recordings/ in the way
     summary = record_rollouts(
         policy, lambda: env, episodes, seed, path, deterministic=deterministic, greedy=greedy, video=video,
         video_every=video_every,

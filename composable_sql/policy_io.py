@@ -112,8 +112,11 @@ def save_policy(
     next_obs [N, S], terminated [N], written as a second payload (``TRANSITIONS_FILE``).
     """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise CsqlError(f"{path} already exists; choose another --out or pass --overwrite")
+    check_policy_out(path, overwrite)
+    for name, value in policy.state_dict().items():
+        if torch.is_floating_point(value) and bool(torch.isnan(value).any()):
+            raise CsqlError(f"the policy holds NaN weights ({name}); nothing was written (training diverged: "
+                            "a temperature too small for float32, or a learning rate too high?)")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
@@ -136,6 +139,7 @@ def save_policy(
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "files": files,
         }
+        # Python's JSON (space bounds may be +-Infinity, which the card format keeps; see strict_json for output)
         (tmp / CARD_FILE).write_text(json.dumps(full, indent=2, sort_keys=False, default=_json))
         _fsync_dir(tmp)
         if path.exists():
@@ -149,6 +153,48 @@ def save_policy(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def check_policy_out(path: str | Path, overwrite: bool, flag: str = "--out") -> None:
+    """A policy folder may be written at ``path``: a new path, or (``overwrite``) an existing policy folder.
+
+    Refused, so that a typo never deletes anything else: a file; an existing folder without ``overwrite``; a folder
+    that is not a policy folder (no card), the current folder or one above it; and any path directly inside a
+    registry name folder (versions are written by the registry only, and never replaced).
+    """
+    path = Path(path)
+    if (path.parent / ".last_version").exists():  # registry.LAST_VERSION_FILE (registry imports this module)
+        raise CsqlError(f"{flag} {path} is inside a registry; entries are written by the registry and never "
+                        "replaced (train without --out for a new version, or choose another folder)")
+    if not path.exists():
+        return
+    if not path.is_dir():
+        raise CsqlError(f"{flag} {path} is a file, not a policy folder")
+    if not overwrite:
+        raise CsqlError(f"{path} already exists; choose another {flag} or pass --overwrite")
+    cwd = Path.cwd().resolve()
+    if path.resolve() == cwd or path.resolve() in cwd.parents:
+        raise CsqlError(f"{flag} {path} is the current folder or above it; choose a new folder")
+    if not (path / CARD_FILE).is_file():
+        raise CsqlError(f"{flag} {path} is a folder but not a policy folder (no {CARD_FILE}); --overwrite "
+                        "replaces policy folders only")
+
+
+def _finite_or_none(o):
+    """NaN and infinities as null (JSON has no such numbers); containers recursively."""
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _finite_or_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_or_none(v) for v in o]
+    return o
+
+
+def strict_json(obj, **kwargs) -> str:
+    """``json.dumps`` that writes valid JSON only (for ``--json`` output read by other tools): NaN / inf become
+    null, numpy values plain numbers."""
+    return json.dumps(_finite_or_none(json.loads(json.dumps(obj, default=_json))), allow_nan=False, **kwargs)
 
 
 def _json(o):

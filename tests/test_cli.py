@@ -257,3 +257,94 @@ def test_the_cards_task_default_explains_a_maze_file_that_is_not_here():
         _card_task({"task": "maze:no/such/maze.txt"}, "p")
     with pytest.raises(CsqlError, match="its card names no task"):
         _card_task({}, "p")
+
+
+def _tree(root: Path) -> dict:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_overwrite_replaces_policy_folders_only_and_never_a_registry_entry(tmp_path, trained):
+    """--overwrite on a folder that is not a policy folder, the current folder, or a path inside a registry is
+    refused before any training, and what is there is untouched."""
+    notes = tmp_path / "thesis"
+    notes.mkdir()
+    (notes / "thesis.tex").write_text("years of work")
+    reg = tmp_path / "reg"
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--registry", str(reg),
+                              "--eval-every", "0", "--quiet", *TINY])
+    assert res.exit_code == 0, res.output
+    before = _tree(reg)
+    cases = [
+        (["train", "--out", str(notes), "--overwrite"], "is a folder but not a policy folder (no card.json)"),
+        (["solve", "-o", str(notes), "--overwrite"], "is a folder but not a policy folder (no card.json)"),
+        (["train", "--out", str(reg), "--overwrite"], "is a folder but not a policy folder"),
+        (["train", "--out", str(reg / "multigoal" / "1"), "--overwrite"], "is inside a registry"),
+        (["train", "--out", str(reg / "multigoal" / "9")], "is inside a registry"),
+        (["train", "--out", ".", "--overwrite"], "is the current folder or above it"),
+    ]
+    for args, message in cases:
+        res = runner.invoke(app, [*args, "--steps", "60", *TINY] if args[0] == "train" else args)
+        assert res.exit_code == 1 and message in res.stderr, (args, res.output)
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert (notes / "thesis.tex").read_text() == "years of work" and len(list(notes.iterdir())) == 1
+    assert _tree(reg) == before
+    # a policy folder is still replaced with --overwrite
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--out", str(tmp_path / "p"),
+                              "--eval-every", "0", "--quiet", *TINY])
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--out", str(tmp_path / "p"),
+                              "--overwrite", "--eval-every", "0", "--quiet", *TINY])
+    assert res.exit_code == 0, res.output
+
+
+def test_an_existing_checkpoint_is_replaced_only_when_resumed_or_with_overwrite(tmp_path):
+    victim = tmp_path / "victim.pt"
+    victim.write_bytes(b"an export someone kept")
+    args = ["train", "--task", "multigoal", "--steps", "60", "--out", str(tmp_path / "p"), "--eval-every", "0",
+            "--quiet", *TINY, "--checkpoint", str(victim)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 1 and f"--checkpoint {victim} already exists" in res.stderr, res.output
+    assert victim.read_bytes() == b"an export someone kept" and not (tmp_path / "p").exists()
+    ck = tmp_path / "run.ckpt"
+    base = ["train", "--task", "multigoal", "--eval-every", "0", "--quiet", *TINY, "--checkpoint", str(ck)]
+    assert runner.invoke(app, [*base, "--steps", "60", "--out", str(tmp_path / "a")]).exit_code == 0
+    res = runner.invoke(app, [*base, "--steps", "120", "--out", str(tmp_path / "b"), "--resume", str(ck)])
+    assert res.exit_code == 0, res.output  # resuming into the same file is the documented way
+    res = runner.invoke(app, [*base, "--steps", "60", "--out", str(tmp_path / "c"), "--overwrite"])
+    assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--task", "", "--steps", "60"], "--task must not be empty"),
+    (["eval", "x", "--task", " "], "--task must not be empty"),
+    (["eval", "x", "--greedy", "100000000"], "--greedy must be between 0 and 4096"),
+])
+def test_empty_task_and_huge_greedy_are_refused(args, message):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 1 and res.stderr.strip() == f"error: {message}" or message in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_export_to_a_folder_and_a_name_taken_by_a_file_are_refused_up_front(tmp_path):
+    reg = tmp_path / "reg"
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--registry", str(reg),
+                              "--eval-every", "0", "--quiet", *TINY])
+    assert res.exit_code == 0, res.output
+    (tmp_path / "dd.pt").mkdir()
+    res = runner.invoke(app, ["registry", "export", "multigoal@1", "-o", str(tmp_path / "dd.pt"), "--overwrite",
+                              "--registry", str(reg)])
+    assert res.exit_code == 1 and "is a folder; give a .pt file name" in res.stderr, res.output
+    (reg / "stray").write_text("not an entry")
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--registry", str(reg), "--name",
+                              "stray", "--quiet", *TINY])
+    assert res.exit_code == 1 and "is a file, so no entry 'stray' can be saved there" in res.stderr, res.output
+    assert (reg / "stray").read_text() == "not an entry"
+
+
+def test_a_run_that_diverges_to_nan_saves_nothing(tmp_path):
+    """alpha 1e-320 passes the > 0 check but overflows float32: the NaN policy is refused, not stored as 'ok'."""
+    reg = tmp_path / "reg"
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--alpha", "1e-320", "--steps", "120", "--registry",
+                              str(reg), "--set", "learning_starts=50", "--set", "warmup_steps=50", "--eval-every", "0",
+                              "--quiet"])
+    assert res.exit_code == 1 and "holds NaN weights" in res.stderr and "nothing was written" in res.stderr, res.output
+    assert not (reg / "multigoal").exists()

@@ -44,7 +44,7 @@ def test_plot_draws_a_point_task_policy_with_its_curve(tmp_path):
     assert res.exit_code == 0, res.output
     assert png.read_bytes()[:4] == b"\x89PNG"
     res = runner.invoke(app, ["plot", str(out), "-o", str(tmp_path / "g.png"), "--greedy", "-1"])
-    assert res.exit_code == 1 and "--greedy must be >= 0" in res.output
+    assert res.exit_code == 1 and "--greedy must be between 0 and 4096" in res.output
     policy, _ = load_policy(out)  # a card without a training curve (a composed entry's): the returns panel only
     drawn = plot_continuous(policy, make_env("point-reach-left"), tmp_path / "nocurve.png", episodes=2, curve=[])
     assert drawn.read_bytes()[:4] == b"\x89PNG"

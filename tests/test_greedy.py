@@ -97,9 +97,9 @@ def test_cli_refuses_a_negative_greedy_and_greedy_on_a_discrete_policy():
     from composable_sql.errors import CsqlError
 
     res = CliRunner().invoke(app, ["eval", "no-such-entry", "--greedy", "-1"])
-    assert res.exit_code != 0 and "--greedy must be >= 0" in res.output
+    assert res.exit_code != 0 and "--greedy must be between 0 and 4096" in res.output
     res = CliRunner().invoke(app, ["rollout", "no-such-entry", "--task", "reach-left", "--greedy", "-2"])
-    assert res.exit_code != 0 and "--greedy must be >= 0" in res.output
+    assert res.exit_code != 0 and "--greedy must be between 0 and 4096" in res.output
     for cmd in (["eval", "no-such-entry"], ["rollout", "no-such-entry", "--task", "reach-left"]):
         res = CliRunner().invoke(app, [*cmd, "--greedy", "4", "--deterministic"])
         assert res.exit_code != 0 and "choose one of --greedy and --deterministic" in res.output

@@ -79,3 +79,16 @@ def test_existing_folder_is_not_overwritten_without_asking(tmp_path):
     save_policy(path, make_policy(1), {"kind": "trained", "tag": "second"}, overwrite=True)
     assert json.loads((path / CARD_FILE).read_text())["tag"] == "second"
     assert [p.name for p in tmp_path.iterdir()] == ["p"]  # no temp folders left behind
+
+
+def test_nan_weights_are_never_written_and_json_output_is_strict(tmp_path):
+    from composable_sql.policy_io import strict_json
+
+    policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
+    with torch.no_grad():
+        next(policy.parameters())[0, 0] = float("nan")
+    with pytest.raises(CsqlError, match=r"holds NaN weights \(q\.net\.state_in\.weight\); nothing was written"):
+        save_policy(tmp_path / "p", policy, {"kind": "trained"})
+    assert not (tmp_path / "p").exists() and list(tmp_path.iterdir()) == []
+    text = strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32(2.5), "d": (1, 2)})
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2.5, "d": [1, 2]}
