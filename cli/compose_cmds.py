@@ -92,14 +92,14 @@ def compose(
                         command=command, bound_iterations=bound_iterations,
                         correct=correct, correction_iterations=correction_iterations)
     entry = reg.save(name, res.policy, res.card, res.states, res.transitions)
-    _summary(res.card, entry)
+    _summary(res.card, entry, eval_episodes)
 
 
 def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def _summary(card: dict, entry) -> None:
+def _summary(card: dict, entry, eval_episodes: int = 1) -> None:
     table = Table(title=escape(f"composed {entry.ref}"), show_header=True)
     table.add_column("")
     table.add_column("value", justify="right")
@@ -135,6 +135,8 @@ def _summary(card: dict, entry) -> None:
         shown = {k: v for k, v in m.items() if k not in ("task", "episodes") and not isinstance(v, dict)}
         table.add_row(escape(f"eval on {m['task']} ({m['episodes']} episodes)"),
                       escape(", ".join(f"{k} {_fmt(v)}" for k, v in shown.items())))
+    elif eval_episodes == 0:
+        table.add_row("eval", "skipped (--eval-episodes 0)")
     else:
         table.add_row("eval", "no combined task is known for these parents")
     out_console.print(table)

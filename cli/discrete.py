@@ -49,8 +49,8 @@ def solve(
     task = _task_name(task, maze, default="maze-two-routes")
     spec, env = _maze_env(task)
     alpha = spec.default_alpha if alpha is None else alpha
-    if not alpha >= 0:
-        raise CsqlError(f"--alpha must be >= 0 (got {alpha})")
+    if not 0 <= alpha < float("inf"):
+        raise CsqlError(f"--alpha must be finite and >= 0 (got {alpha})")
     if not 0 <= gamma < 1:
         raise CsqlError(f"--gamma must be in [0, 1) (got {gamma})")
     if output is not None and output.suffix.lower() not in (".json", ".png", ""):

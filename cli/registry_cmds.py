@@ -61,6 +61,8 @@ def list_cmd(
 ):
     """List every entry (all versions) with kind, task, algo, alpha, size and date."""
     reg = _registry(registry)
+    if registry is not None and not reg.root.is_dir():  # a typo in the path is not an empty registry
+        raise CsqlError(f"--registry {registry} is not a folder")
     rows = reg.list()
     if as_json:
         typer.echo(json.dumps(rows))
@@ -184,6 +186,8 @@ def import_cmd(
     registry: RegistryOpt = None,
 ):
     """Add a .pt export as a new entry (checked in full first; pickled objects are refused)."""
+    if name is not None and not name.strip():
+        raise CsqlError("--name must not be empty")
     entry = _registry(registry, write=True).import_(file, name=name)
     out_console.print(f"imported {escape(str(file))} as [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})",
                       highlight=False)

@@ -49,7 +49,13 @@ def resolve_weights(n: int, weights: Sequence[float] | None) -> list[float]:
         raise CsqlError(f"got {len(w)} weights for {n} constituents; give one weight per constituent")
     if not all(math.isfinite(x) and x >= 0 for x in w) or sum(w) == 0:
         raise CsqlError(f"weights must be finite, non-negative and not all zero (got {w})")
+    if max(w) > MAX_WEIGHT:
+        raise CsqlError(f"weights must be at most {MAX_WEIGHT:g} (got {max(w):g}): w * Q overflows float32 long "
+                        "before that matters (only the ratios and alpha / sum(w) shape the policy)")
     return w
+
+
+MAX_WEIGHT = 1e6
 
 
 def parse_weights(text: str | None) -> list[float] | None:

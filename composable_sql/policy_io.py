@@ -256,10 +256,15 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module,
         raise CsqlError(f"{path}: unknown policy class {card.get('policy_class')!r}")
     try:
         policy = builder(dict(card["policy_spec"]))
+    except (ValueError, TypeError, KeyError) as e:
+        raise CsqlError(f"{path}: the card's policy_spec does not describe a {card.get('policy_class')} "
+                        f"({e})") from None
+    try:
         tensors = load_file(path / WEIGHTS_FILE)
         policy.load_state_dict(tensors, strict=True)
     except (SafetensorError, RuntimeError, KeyError, TypeError) as e:
-        raise CsqlError(f"{path}: weights do not match the card ({str(e).splitlines()[0]})") from None
+        detail = " ".join(line.strip() for line in str(e).splitlines() if line.strip())  # keeps the key names
+        raise CsqlError(f"{path}: weights do not match the card ({detail[:300]})") from None
     check_card_fits_policy(card, policy, path)
     return policy.to(device).eval(), card
 

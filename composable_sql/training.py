@@ -102,14 +102,21 @@ def train(
     wall_offset, eval_time = 0.0, 0.0
     if resume is not None:
         state = _load_checkpoint(resume, meta)
-        learner.load_state_dict(state["learner"])
-        replay.load_state_dict(state["replay"])
-        rng.bit_generator.state = json.loads(state["rng"])
-        loop = json.loads(state["loop"])
-        t, episode, ep_ret, ep_len = loop["t"], loop["episode"], loop["ep_ret"], loop["ep_len"]
-        wall_offset, eval_time = loop["wall_s"], loop["eval_s"]
-        result.curve, result.episodes = loop["curve"], loop["episodes"]
-        saved = state["ep_actions"].numpy()
+        try:
+            learner.load_state_dict(state["learner"])
+            replay.load_state_dict(state["replay"])
+            rng.bit_generator.state = json.loads(state["rng"])
+            loop = json.loads(state["loop"])
+            t, episode, ep_ret, ep_len = loop["t"], loop["episode"], loop["ep_ret"], loop["ep_len"]
+            wall_offset, eval_time = loop["wall_s"], loop["eval_s"]
+            result.curve, result.episodes = loop["curve"], loop["episodes"]
+            saved = state["ep_actions"].numpy()
+            if not discrete and saved.size and saved.reshape(len(saved), -1).shape[1] != act_dim:
+                raise ValueError(f"the episode's saved actions have {saved.reshape(len(saved), -1).shape[1]} "
+                                 f"dimensions, the task {act_dim}")
+        except (KeyError, ValueError, TypeError, RuntimeError, AttributeError) as e:  # JSONDecodeError is a ValueError
+            detail = " ".join(str(e).split())[:200]
+            raise CsqlError(f"checkpoint {resume} is damaged ({type(e).__name__}: {detail})") from None
         ep_actions = [int(a) for a in saved] if discrete else list(saved)
         if t > cfg.steps:
             raise CsqlError(f"checkpoint is at step {t}, beyond the requested {cfg.steps} steps")

@@ -348,3 +348,41 @@ def test_a_run_that_diverges_to_nan_saves_nothing(tmp_path):
                               "--quiet"])
     assert res.exit_code == 1 and "holds NaN weights" in res.stderr and "nothing was written" in res.stderr, res.output
     assert not (reg / "multigoal").exists()
+
+
+def test_registry_list_of_a_missing_root_import_with_an_empty_name_and_huge_weights_are_refused(tmp_path, trained):
+    res = runner.invoke(app, ["registry", "list", "--registry", str(tmp_path / "typo")])
+    assert res.exit_code == 1 and f"--registry {tmp_path / 'typo'} is not a folder" in res.stderr, res.output
+    res = runner.invoke(app, ["registry", "import", str(tmp_path / "x.pt"), "--name", "", "--registry",
+                              str(tmp_path / "reg")])
+    assert res.exit_code == 1 and "--name must not be empty" in res.stderr, res.output
+    from composable_sql.compose import resolve_weights
+    from composable_sql.errors import CsqlError
+
+    with pytest.raises(CsqlError, match="weights must be at most 1e"):
+        resolve_weights(2, [1e200, 1.0])
+    assert resolve_weights(2, [1e6, 1.0]) == [1e6, 1.0]
+
+
+def test_a_damaged_policy_spec_and_a_damaged_checkpoint_are_one_line_errors(tmp_path, trained):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(trained, bad)
+    card = json.loads((bad / "card.json").read_text())
+    card["policy_spec"]["alpha"] = "x"
+    (bad / "card.json").write_text(json.dumps(card))
+    res = runner.invoke(app, ["eval", str(bad), "--episodes", "1"])
+    assert res.exit_code == 1 and "the card's policy_spec does not describe a EnergyPolicy" in res.stderr, res.output
+    ck = tmp_path / "run.ckpt"
+    base = ["train", "--task", "multigoal", "--eval-every", "0", "--quiet", *TINY]
+    res = runner.invoke(app, [*base, "--steps", "60", "--out", str(tmp_path / "a"), "--checkpoint", str(ck)])
+    assert res.exit_code == 0, res.output
+    import torch
+
+    state = torch.load(ck, weights_only=True)
+    state["loop"] = "{not json"
+    torch.save(state, ck)
+    res = runner.invoke(app, [*base, "--steps", "120", "--out", str(tmp_path / "b"), "--resume", str(ck)])
+    assert res.exit_code == 1 and f"checkpoint {ck} is damaged (JSONDecodeError" in res.stderr, res.output
+    assert res.stderr.strip().splitlines()[-1].startswith("error: checkpoint")  # one line (after the short-run warning)

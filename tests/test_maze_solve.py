@@ -96,7 +96,8 @@ def test_solve_saves_json_png_and_a_policy_folder_that_evaluates(tmp_path):
     "args, message",
     [
         (["--task", "multigoal"], "is not a maze"),
-        (["--alpha", "-1"], "--alpha must be >= 0"),
+        (["--alpha", "-1"], "--alpha must be finite and >= 0"),
+        (["--alpha", "inf"], "--alpha must be finite and >= 0"),
         (["--gamma", "1"], "--gamma must be in [0, 1)"),
         (["-o", "x.txt"], "-o must name a .json file, a .png file or a policy folder"),
         (["--task", "maze:/no/such/maze.txt"], "no maze file at /no/such/maze.txt"),
