@@ -223,7 +223,7 @@ def read_card(path: str | Path) -> dict:
         raise CsqlError(f"{path} is not a policy folder: it has no {CARD_FILE}")
     try:
         card = json.loads(card_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:  # RecursionError: absurdly nested
         raise CsqlError(f"{card_path} is not valid JSON ({e.msg if hasattr(e, 'msg') else e})") from None
     if not isinstance(card, dict) or card.get("schema_version") != SCHEMA_VERSION:
         got = card.get("schema_version") if isinstance(card, dict) else None
@@ -244,6 +244,8 @@ def verify_policy(path: str | Path) -> dict:
             raise CsqlError(f"{path}: payload {name} is missing")
         if sha256_file(f) != digest:
             raise CsqlError(f"{path}: payload {name} is corrupt (sha256 does not match the card)")
+    load_replay_states(path)  # the replay payloads must also be readable and of the policy's shapes
+    load_replay_transitions(path)
     return card
 
 
@@ -305,7 +307,28 @@ def load_replay_states(path: str | Path) -> np.ndarray | None:
     path = Path(path)
     if not (path / STATES_FILE).is_file():
         return None
-    return load_file(path / STATES_FILE)["obs"].numpy()
+    obs = _read_payload(path, STATES_FILE, ("obs",))["obs"]
+    dim = _spec_dim(path, "obs_dim")
+    if obs.ndim != 2 or (dim is not None and obs.shape[1] != dim):
+        raise CsqlError(f"{path}: {STATES_FILE} holds states of shape {list(obs.shape)}, not [N, {dim or 'S'}]")
+    return obs
+
+
+def _read_payload(path: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays of a safetensors payload with exactly ``keys``, or one clear error."""
+    try:
+        arrays = {k: v.numpy() for k, v in load_file(path / name).items()}
+    except (SafetensorError, OSError, RuntimeError, TypeError) as e:
+        raise CsqlError(f"{path}: {name} is not a readable tensor file ({' '.join(str(e).split())[:120]})") from None
+    if sorted(arrays) != sorted(keys):
+        raise CsqlError(f"{path}: {name} holds {sorted(arrays)}, expected {list(keys)}")
+    return arrays
+
+
+def _spec_dim(path: Path, key: str) -> int | None:
+    spec = read_card(path).get("policy_spec")
+    value = spec.get(key) if isinstance(spec, dict) else None
+    return value if isinstance(value, int) else None
 
 
 def _transition_tensors(transitions: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -324,4 +347,14 @@ def load_replay_transitions(path: str | Path) -> dict[str, np.ndarray] | None:
     path = Path(path)
     if not (path / TRANSITIONS_FILE).is_file():
         return None
-    return {k: v.numpy() for k, v in load_file(path / TRANSITIONS_FILE).items()}
+    t = _read_payload(path, TRANSITIONS_FILE, TRANSITION_KEYS)
+    obs_dim, act_dim = _spec_dim(path, "obs_dim"), _spec_dim(path, "act_dim")
+    n = len(t["obs"])
+    ok = (t["obs"].ndim == 2 and t["next_obs"].shape == t["obs"].shape and t["terminated"].shape == (n,)
+          and t["act"].ndim in (1, 2) and len(t["act"]) == n
+          and (obs_dim is None or t["obs"].shape[1] == obs_dim)
+          and (act_dim is None or t["act"].ndim == 1 or t["act"].shape[1] == act_dim))
+    if not ok:
+        shapes = {k: list(v.shape) for k, v in t.items()}
+        raise CsqlError(f"{path}: {TRANSITIONS_FILE} has inconsistent shapes {shapes}")
+    return t

@@ -92,3 +92,39 @@ def test_nan_weights_are_never_written_and_json_output_is_strict(tmp_path):
     assert not (tmp_path / "p").exists() and list(tmp_path.iterdir()) == []
     text = strict_json({"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32(2.5), "d": (1, 2)})
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2.5, "d": [1, 2]}
+
+
+@pytest.mark.parametrize("payload, message", [
+    ("states-garbage", "replay_states.safetensors is not a readable tensor file"),
+    ("states-1d", "holds states of shape [10], not [N, 3]"),
+    ("states-wrong-dim", "holds states of shape [10, 4], not [N, 3]"),
+    ("states-wrong-key", "holds ['x'], expected ['obs']"),
+    ("transitions-short-act", "has inconsistent shapes"),
+])
+def test_replay_payloads_with_valid_hashes_but_bad_content_fail_verify_in_one_line(tmp_path, payload, message):
+    """A hand-made payload whose sha256 was written into the card still has to be a sample of this policy."""
+    from safetensors.torch import save_file
+
+    from composable_sql.policy_io import TRANSITIONS_FILE, sha256_file
+
+    rng = np.random.default_rng(0)
+    trans = {"obs": rng.normal(size=(10, 3)), "act": rng.normal(size=(10, 2)), "next_obs": rng.normal(size=(10, 3)),
+             "terminated": np.zeros(10)}
+    path = save_policy(tmp_path / "p", make_policy(), {"kind": "trained"},
+                       replay_states=rng.normal(size=(10, 3)).astype(np.float32), transitions=trans)
+    verify_policy(path)  # the honest one passes
+    kind, what = payload.split("-", 1)
+    target = path / (STATES_FILE if kind == "states" else TRANSITIONS_FILE)
+    if what == "garbage":
+        target.write_bytes(b"\x00garbage")
+    elif kind == "states":
+        shape = (10, 3) if what == "wrong-key" else (10,) if what == "1d" else (10, 4)
+        key, arr = ("x" if what == "wrong-key" else "obs"), np.zeros(shape)
+        save_file({key: torch.as_tensor(arr, dtype=torch.float32)}, target)
+    else:
+        save_file({k: torch.as_tensor(v[:5] if k == "act" else v) for k, v in trans.items()}, target)
+    card = json.loads((path / CARD_FILE).read_text())
+    card["files"][target.name] = sha256_file(target)
+    (path / CARD_FILE).write_text(json.dumps(card))
+    with pytest.raises(CsqlError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        verify_policy(path)
