@@ -31,7 +31,9 @@ def _maze_env(task: str):
 
 
 def solve(
-    task: Annotated[str, typer.Option(help="Maze task (maze-* or maze:FILE).")] = "maze-two-routes",
+    task: Annotated[
+        str | None, typer.Option(help="Maze task (maze-* or maze:FILE; default: maze-two-routes).")
+    ] = None,
     maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     alpha: Annotated[float | None, typer.Option(help="Temperature (default: the task's; 0 = hard optimum).")] = None,
     gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.99,

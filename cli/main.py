@@ -60,7 +60,7 @@ def _task_name(task: str | None, maze: Path | None, default: str | None = "multi
 
     if task is not None and not task.strip():
         raise CsqlError("--task must not be empty (see `csql tasks`)")
-    if maze is not None and task is not None and task != default:
+    if maze is not None and task is not None:  # the commands' --task defaults are None, so this is a given --task
         raise CsqlError(f"give --task or --maze, not both (--task {task}, --maze {maze})")
     return task_with_maze(task or default, maze) if maze is not None else (task or default)
 
@@ -99,7 +99,7 @@ def _load(path: Path, device: str = "cpu", registry: Path | None = None):
 @app.command()
 @cli_errors
 def train(
-    task: Annotated[str, typer.Option(help="Task name (see `csql tasks`).")] = "multigoal",
+    task: Annotated[str | None, typer.Option(help="Task name (see `csql tasks`; default: multigoal).")] = None,
     maze: Annotated[Path | None, typer.Option(help="A maze file (the same as --task maze:FILE).")] = None,
     algo: Annotated[str, typer.Option(help="Learner: sql | ddpg (discrete tasks: see `csql tasks`).")] = "sql",
     steps: Annotated[int | None, typer.Option(help="Env steps (default: the task's suggestion).")] = None,

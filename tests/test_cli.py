@@ -108,6 +108,8 @@ def test_help_works_for_every_command(cmd):
         (["compose", "a", "b", "--registry", "/proc/reg"], "--registry /proc/reg: cannot write to /proc/"),
         (["registry", "import", "/etc/hostname", "--registry", "/proc/reg"], "--registry /proc/reg: cannot write"),
         (["eval", "x", "--task", "point-reach-left", "--maze", "/etc/hostname"], "give --task or --maze, not both"),
+        (["train", "--task", "multigoal", "--maze", "/etc/hostname"], "give --task or --maze, not both"),
+        (["solve", "--task", "maze-two-routes", "--maze", "/etc/hostname"], "give --task or --maze, not both"),
         (["eval", "foo@1.pt"], "no .pt file at foo@1.pt"),
         (["train", "--eval-episodes", "0"], "--eval-episodes must be >= 1"),
         (["train", "--set", "batch_size=0"], "config batch_size=0: must be >= 1"),
