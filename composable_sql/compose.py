@@ -234,6 +234,9 @@ def compose_continuous(
     """
     w = resolve_weights(len(policies), weights)
     leaves = [(q, wi * wq) for p, wi in zip(policies, w, strict=True) for q, wq in _continuous_parts(p)]
+    if max(wq for _, wq in leaves) > MAX_WEIGHT:  # nested compositions multiply their weights
+        raise CsqlError(f"the flattened leaf weights reach {max(wq for _, wq in leaves):g} > {MAX_WEIGHT:g} "
+                        "(weights of composed parents multiply); use smaller weights")
     proposals = [s for p in policies for s in _proposal_samplers(p)]
     first = policies[0]
     if warm_start is not None:

@@ -175,7 +175,7 @@ def check_policy_out(path: str | Path, overwrite: bool, flag: str = "--out") -> 
     cwd = Path.cwd().resolve()
     if path.resolve() == cwd or path.resolve() in cwd.parents:
         raise CsqlError(f"{flag} {path} is the current folder or above it; choose a new folder")
-    if not (path / CARD_FILE).is_file():
+    if not (path / CARD_FILE).is_file() and any(path.iterdir()):  # an empty folder risks nothing
         raise CsqlError(f"{flag} {path} is a folder but not a policy folder (no {CARD_FILE}); --overwrite "
                         "replaces policy folders only")
 
@@ -258,9 +258,9 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module,
         raise CsqlError(f"{path}: unknown policy class {card.get('policy_class')!r}")
     try:
         policy = builder(dict(card["policy_spec"]))
-    except (ValueError, TypeError, KeyError) as e:
-        raise CsqlError(f"{path}: the card's policy_spec does not describe a {card.get('policy_class')} "
-                        f"({e})") from None
+    except (ValueError, TypeError, KeyError, RuntimeError) as e:
+        raise CsqlError(f"{path}: the card's policy_spec does not describe a policy of class "
+                        f"{card.get('policy_class')} ({e})") from None
     try:
         tensors = load_file(path / WEIGHTS_FILE)
         policy.load_state_dict(tensors, strict=True)
@@ -308,9 +308,7 @@ def load_replay_states(path: str | Path) -> np.ndarray | None:
     if not (path / STATES_FILE).is_file():
         return None
     obs = _read_payload(path, STATES_FILE, ("obs",))["obs"]
-    dim = _spec_dim(path, "obs_dim")
-    if obs.ndim != 2 or (dim is not None and obs.shape[1] != dim):
-        raise CsqlError(f"{path}: {STATES_FILE} holds states of shape {list(obs.shape)}, not [N, {dim or 'S'}]")
+    check_replay_arrays(path, read_card(path).get("policy_spec"), states=obs)
     return obs
 
 
@@ -325,10 +323,29 @@ def _read_payload(path: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.
     return arrays
 
 
-def _spec_dim(path: Path, key: str) -> int | None:
-    spec = read_card(path).get("policy_spec")
-    value = spec.get(key) if isinstance(spec, dict) else None
-    return value if isinstance(value, int) else None
+def check_replay_arrays(where, spec, states=None, transitions=None) -> None:
+    """Stored replay samples must be arrays of the policy's shapes: states [N, obs_dim]; transitions obs and
+    next_obs [N, obs_dim], act [N, act_dim] (or [N] for discrete actions), terminated [N]. ``spec``: the card's
+    policy_spec (dims are checked where it names them); ``where``: the folder or file, for the message."""
+    spec = spec if isinstance(spec, dict) else {}
+    obs_dim, act_dim = (spec.get(k) if isinstance(spec.get(k), int) else None for k in ("obs_dim", "act_dim"))
+    if states is not None:
+        obs = np.asarray(states)
+        if obs.ndim != 2 or (obs_dim is not None and obs.shape[1] != obs_dim):
+            raise CsqlError(f"{where}: {STATES_FILE} holds states of shape {list(obs.shape)}, "
+                            f"not [N, {obs_dim or 'S'}]")
+    if transitions is not None:
+        t = {k: np.asarray(v) for k, v in transitions.items()}
+        if sorted(t) != sorted(TRANSITION_KEYS):
+            raise CsqlError(f"{where}: {TRANSITIONS_FILE} holds {sorted(t)}, expected {list(TRANSITION_KEYS)}")
+        n = len(t["obs"]) if t["obs"].ndim else -1
+        ok = (t["obs"].ndim == 2 and t["next_obs"].shape == t["obs"].shape and t["terminated"].shape == (n,)
+              and t["act"].ndim in (1, 2) and len(t["act"]) == n
+              and (obs_dim is None or t["obs"].shape[1] == obs_dim)
+              and (act_dim is None or t["act"].ndim == 1 or t["act"].shape[1] == act_dim))
+        if not ok:
+            shapes = {k: list(v.shape) for k, v in t.items()}
+            raise CsqlError(f"{where}: {TRANSITIONS_FILE} has inconsistent shapes {shapes}")
 
 
 def _transition_tensors(transitions: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -348,13 +365,5 @@ def load_replay_transitions(path: str | Path) -> dict[str, np.ndarray] | None:
     if not (path / TRANSITIONS_FILE).is_file():
         return None
     t = _read_payload(path, TRANSITIONS_FILE, TRANSITION_KEYS)
-    obs_dim, act_dim = _spec_dim(path, "obs_dim"), _spec_dim(path, "act_dim")
-    n = len(t["obs"])
-    ok = (t["obs"].ndim == 2 and t["next_obs"].shape == t["obs"].shape and t["terminated"].shape == (n,)
-          and t["act"].ndim in (1, 2) and len(t["act"]) == n
-          and (obs_dim is None or t["obs"].shape[1] == obs_dim)
-          and (act_dim is None or t["act"].ndim == 1 or t["act"].shape[1] == act_dim))
-    if not ok:
-        shapes = {k: list(v.shape) for k, v in t.items()}
-        raise CsqlError(f"{path}: {TRANSITIONS_FILE} has inconsistent shapes {shapes}")
+    check_replay_arrays(path, read_card(path).get("policy_spec"), transitions=t)
     return t

@@ -38,6 +38,7 @@ from composable_sql.policy_io import (
     STATES_FILE,
     TRANSITIONS_FILE,
     WEIGHTS_FILE,
+    check_replay_arrays,
     verify_policy,
 )
 
@@ -130,6 +131,7 @@ def read_pt(file: str | Path) -> tuple[dict, dict[str, torch.Tensor], torch.Tens
         _check_hash(file, STATES_FILE, {"obs": states}, files.get(STATES_FILE))
     if transitions is not None:
         _check_hash(file, TRANSITIONS_FILE, transitions, files.get(TRANSITIONS_FILE))
+    check_replay_arrays(file, card.get("policy_spec"), states=states, transitions=transitions)
     return card, weights, states, transitions
 
 

@@ -395,6 +395,8 @@ class Registry:
                 out.append((e.ref, True, "ok"))
             except CsqlError as err:
                 out.append((e.ref, False, str(err)))
+            except Exception as err:  # noqa: BLE001 - one broken entry must not stop the report on the others
+                out.append((e.ref, False, f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"))
         return out
 
     # ---- single-file exchange

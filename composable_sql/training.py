@@ -256,7 +256,13 @@ def _load_checkpoint(path, meta) -> dict:
     if not isinstance(state, dict) or state.get("format") != "csql-checkpoint-1":
         raise CsqlError(f"{path} is not a csql checkpoint")
     if meta is not None:
-        saved = json.loads(state["meta"])
+        try:
+            saved = json.loads(state["meta"])
+            if not isinstance(saved, dict):
+                raise ValueError("meta is not a JSON object")
+        except (KeyError, TypeError, ValueError) as e:
+            detail = " ".join(str(e).split())[:120]
+            raise CsqlError(f"checkpoint {path} is damaged ({type(e).__name__}: {detail})") from None
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
         if isinstance(saved.get("config"), dict) and isinstance(want.get("config"), dict):
             # written before a config field existed: that run behaved as the field's original value

@@ -322,7 +322,7 @@ def test_an_existing_checkpoint_is_replaced_only_when_resumed_or_with_overwrite(
 ])
 def test_empty_task_and_huge_greedy_are_refused(args, message):
     res = runner.invoke(app, args)
-    assert res.exit_code == 1 and res.stderr.strip() == f"error: {message}" or message in res.stderr, res.output
+    assert res.exit_code == 1 and res.stderr.startswith(f"error: {message}"), res.output
     assert len(res.stderr.strip().splitlines()) == 1
 
 
@@ -375,7 +375,8 @@ def test_a_damaged_policy_spec_and_a_damaged_checkpoint_are_one_line_errors(tmp_
     card["policy_spec"]["alpha"] = "x"
     (bad / "card.json").write_text(json.dumps(card))
     res = runner.invoke(app, ["eval", str(bad), "--episodes", "1"])
-    assert res.exit_code == 1 and "the card's policy_spec does not describe a EnergyPolicy" in res.stderr, res.output
+    assert res.exit_code == 1, res.output
+    assert "the card's policy_spec does not describe a policy of class EnergyPolicy" in res.stderr, res.output
     ck = tmp_path / "run.ckpt"
     base = ["train", "--task", "multigoal", "--eval-every", "0", "--quiet", *TINY]
     res = runner.invoke(app, [*base, "--steps", "60", "--out", str(tmp_path / "a"), "--checkpoint", str(ck)])
@@ -388,3 +389,17 @@ def test_a_damaged_policy_spec_and_a_damaged_checkpoint_are_one_line_errors(tmp_
     res = runner.invoke(app, [*base, "--steps", "120", "--out", str(tmp_path / "b"), "--resume", str(ck)])
     assert res.exit_code == 1 and f"checkpoint {ck} is damaged (JSONDecodeError" in res.stderr, res.output
     assert res.stderr.strip().splitlines()[-1].startswith("error: checkpoint")  # one line (after the short-run warning)
+
+
+def test_a_flattened_name_taken_by_a_file_and_an_empty_out_folder(tmp_path):
+    reg = tmp_path / "reg"
+    reg.mkdir()
+    (reg / "mw__x").write_text("not an entry")  # where the registry keeps the name mw/x
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--registry", str(reg), "--name",
+                              "mw/x", "--quiet", *TINY])
+    assert res.exit_code == 1 and "is a file, so no entry 'mw/x' can be saved there" in res.stderr, res.output
+    empty = tmp_path / "empty"
+    empty.mkdir()  # an empty folder risks nothing: --overwrite fills it
+    res = runner.invoke(app, ["train", "--task", "multigoal", "--steps", "60", "--out", str(empty), "--overwrite",
+                              "--eval-every", "0", "--quiet", *TINY])
+    assert res.exit_code == 0 and (empty / "card.json").is_file(), res.output

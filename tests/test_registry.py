@@ -584,3 +584,23 @@ def test_a_transition_sample_travels_with_the_entry_and_its_pt(reg, tmp_path):
             np.testing.assert_array_equal(got[k], v)
     flip_byte(entry.path / TRANSITIONS_FILE)
     assert "replay_transitions.safetensors is corrupt" in reg.verify("a@1")[0][2]
+
+
+def test_a_pt_whose_replay_states_do_not_fit_the_policy_is_refused_on_import(reg, tmp_path):
+    """The shape checks of a folder's payloads apply to a .pt export too (the hash alone does not make it fit)."""
+    import hashlib
+
+    from composable_sql.policy_pt import safetensors_bytes
+
+    policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
+    reg.save("ok", policy, {"kind": "trained", "task": "x"}, states(10, 2))
+    pt = reg.export("ok", tmp_path / "ok.pt")
+    blob = torch.load(pt, weights_only=True)
+    blob["replay_states"] = torch.zeros(4, 3)
+    card = json.loads(blob["card"])
+    card["files"][STATES_FILE] = hashlib.sha256(safetensors_bytes({"obs": blob["replay_states"]})).hexdigest()
+    blob["card"] = json.dumps(card)
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(CsqlError, match=r"holds states of shape \[4, 3\], not \[N, 2\]"):
+        reg.import_(tmp_path / "bad.pt", name="bad")
+    assert reg.versions("bad") == []
