@@ -7,3 +7,8 @@ class CsqlError(Exception):
     The message is a complete sentence that says what is wrong and, where it helps,
     what to do instead. The CLI prints it as ``error: <message>`` and exits with 1.
     """
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """An exception's message on one line (whitespace and newlines collapsed), at most ``limit`` characters."""
+    return " ".join(str(err).split())[:limit]

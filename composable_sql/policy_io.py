@@ -27,7 +27,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from composable_sql import __version__
-from composable_sql.errors import CsqlError
+from composable_sql.errors import CsqlError, one_line
 from composable_sql.policy import EnergyPolicy
 
 SCHEMA_VERSION = 1
@@ -265,8 +265,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module,
         tensors = load_file(path / WEIGHTS_FILE)
         policy.load_state_dict(tensors, strict=True)
     except (SafetensorError, RuntimeError, KeyError, TypeError) as e:
-        detail = " ".join(line.strip() for line in str(e).splitlines() if line.strip())  # keeps the key names
-        raise CsqlError(f"{path}: weights do not match the card ({detail[:300]})") from None
+        raise CsqlError(f"{path}: weights do not match the card ({one_line(e, 300)})") from None  # keeps key names
     check_card_fits_policy(card, policy, path)
     return policy.to(device).eval(), card
 
@@ -317,7 +316,7 @@ def _read_payload(path: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.
     try:
         arrays = {k: v.numpy() for k, v in load_file(path / name).items()}
     except (SafetensorError, OSError, RuntimeError, TypeError) as e:
-        raise CsqlError(f"{path}: {name} is not a readable tensor file ({' '.join(str(e).split())[:120]})") from None
+        raise CsqlError(f"{path}: {name} is not a readable tensor file ({one_line(e, 120)})") from None
     if sorted(arrays) != sorted(keys):
         raise CsqlError(f"{path}: {name} holds {sorted(arrays)}, expected {list(keys)}")
     return arrays

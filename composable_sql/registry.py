@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from composable_sql.errors import CsqlError
+from composable_sql.errors import CsqlError, one_line
 from composable_sql.policy_io import CARD_FILE, load_policy, read_card, save_policy
 
 REGISTRY_SCHEMA = 1
@@ -396,7 +396,7 @@ class Registry:
             except CsqlError as err:
                 out.append((e.ref, False, str(err)))
             except Exception as err:  # noqa: BLE001 - one broken entry must not stop the report on the others
-                out.append((e.ref, False, f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"))
+                out.append((e.ref, False, f"{type(err).__name__}: {one_line(err)}"))
         return out
 
     # ---- single-file exchange

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from composable_sql.errors import CsqlError
+from composable_sql.errors import CsqlError, one_line
 from composable_sql.evaluation import rollout, summarize
 from composable_sql.replay import ReplayBuffer
 from composable_sql.seeding import TRAIN_EPISODES, episode_seed
@@ -111,12 +111,11 @@ def train(
             wall_offset, eval_time = loop["wall_s"], loop["eval_s"]
             result.curve, result.episodes = loop["curve"], loop["episodes"]
             saved = state["ep_actions"].numpy()
-            if not discrete and saved.size and saved.reshape(len(saved), -1).shape[1] != act_dim:
-                raise ValueError(f"the episode's saved actions have {saved.reshape(len(saved), -1).shape[1]} "
-                                 f"dimensions, the task {act_dim}")
+            width = saved.reshape(len(saved), -1).shape[1] if saved.size else act_dim
+            if not discrete and width != act_dim:
+                raise ValueError(f"the episode's saved actions have {width} dimensions, the task {act_dim}")
         except (KeyError, ValueError, TypeError, RuntimeError, AttributeError) as e:  # JSONDecodeError is a ValueError
-            detail = " ".join(str(e).split())[:200]
-            raise CsqlError(f"checkpoint {resume} is damaged ({type(e).__name__}: {detail})") from None
+            raise _damaged(resume, e) from None
         ep_actions = [int(a) for a in saved] if discrete else list(saved)
         if t > cfg.steps:
             raise CsqlError(f"checkpoint is at step {t}, beyond the requested {cfg.steps} steps")
@@ -245,6 +244,10 @@ def first_difference(a, b, prefix: str = "") -> tuple[str, object, object] | Non
     return None if a == b else (prefix, a, b)
 
 
+def _damaged(path, err: Exception) -> CsqlError:
+    return CsqlError(f"checkpoint {path} is damaged ({type(err).__name__}: {one_line(err)})")
+
+
 def _load_checkpoint(path, meta) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -261,8 +264,7 @@ def _load_checkpoint(path, meta) -> dict:
             if not isinstance(saved, dict):
                 raise ValueError("meta is not a JSON object")
         except (KeyError, TypeError, ValueError) as e:
-            detail = " ".join(str(e).split())[:120]
-            raise CsqlError(f"checkpoint {path} is damaged ({type(e).__name__}: {detail})") from None
+            raise _damaged(path, e) from None
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
         if isinstance(saved.get("config"), dict) and isinstance(want.get("config"), dict):
             # written before a config field existed: that run behaved as the field's original value
