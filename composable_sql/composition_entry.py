@@ -32,7 +32,7 @@ from composable_sql.compose import (
     resolve_weights,
 )
 from composable_sql.errors import CsqlError
-from composable_sql.policy_io import load_replay_states, load_replay_transitions
+from composable_sql.policy_io import WEIGHTS_FILE, load_replay_states, load_replay_transitions
 
 
 @dataclass
@@ -150,8 +150,9 @@ def compose_entry(
     """Check, compose, fit (continuous), bound and evaluate; returns the policy and its card.
 
     warm_start: index of the parent whose sampler initialises the composed sampler (None: fresh).
-    The card is kind ``composed`` with ``parents`` (ref, task, weight), ``weights``, ``fit``,
-    ``bounds`` (reward units) and ``metrics`` (evaluation on the combined task, when it resolves).
+    The card is kind ``composed`` with ``parents`` (ref, task, weight, the sha256 of its weights file; None for a
+    ``.pt`` parent), ``weights``, ``fit``, ``bounds`` (reward units) and ``metrics`` (evaluation on the combined
+    task, when it resolves).
     correct: fit the divergence correction C on the parents' stored transitions before the sampler
     (``compose.add_correction``; the energy becomes Q_Sigma - C); its diagnostics go to ``correction``.
     """
@@ -208,7 +209,9 @@ def compose_entry(
         "config": {"weights": w, "fit_steps": fit_steps, "seed": seed},
         "seed": seed,
         "weights": w,
-        "parents": [{"ref": p.ref, "task": p.card.get("task"), "weight": wi} for p, wi in zip(parents, w, strict=True)],
+        "parents": [{"ref": p.ref, "task": p.card.get("task"), "weight": wi,
+                     "weights_sha256": (p.card.get("files") or {}).get(WEIGHTS_FILE)}  # the parent's weights file
+                    for p, wi in zip(parents, w, strict=True)],
         "leaf_tasks": None if leaves is None else [{"task": t, "weight": wj} for t, wj in leaves],
         "fit": fit_info,
         "bounds": bound,

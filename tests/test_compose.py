@@ -265,6 +265,8 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     card = Registry(root).show("point-reach-left+point-reach-up")
     assert card["kind"] == "composed" and card["weights"] == [0.5, 0.5]
     assert [p["ref"] for p in card["parents"]] == ["point-reach-left@1", "point-reach-up@1"]
+    assert [p["weights_sha256"] for p in card["parents"]] == [  # each parent's weights file, as its card has it
+        Registry(root).show(t)["files"]["weights.safetensors"] for t in ("point-reach-left", "point-reach-up")]
     assert card["fit"]["steps"] == 20 and card["fit"]["warm_start"] == "point-reach-up@1"
     b = card["bounds"]
     assert b["available"] and b["units"] == "reward units" and b["weights_sum_to_one"]
