@@ -12,10 +12,15 @@ Per seed:
      never touched), reached (the region was entered at all), collision (the column was touched);
   5. the bound report of the composition (``bounds_continuous.bound_report``, reward units)
      and, for seed 0, a Rerun recording of one episode of each policy (``--record``).
+With ``--prefill explore`` an ``explore`` policy is trained first (15 000 env steps, this seed) and its whole
+replay, relabelled with each run's reward, pre-fills the replays of reach-left, avoid-obstacle and the scratch
+run (``csql train --prefill``): shared exploration data that shows every Q-function the column's neighbourhood
+from all sides (docs/manipulation.md).
 The paper saw: avoid-only never finished, task-only collided every time, the composition avoided
 and succeeded in all trials. Goal: composition >= 90% success with <= 5% of episodes colliding.
 
     python bench/compose_arm.py --seeds 3 --jobs 2 --greedy 64
+    python bench/compose_arm.py --seeds 5 --jobs 5 --greedy 64 --prefill explore --no-record --name compose_arm_prefill
 Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
 """
 
@@ -110,25 +115,32 @@ def built_policies(parts: list, composed, summed, corrected, trained: dict) -> d
 
 def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None,
              greedy: int, avoid_sets: tuple[str, ...] = (), policies: tuple[str, ...] = POLICIES,
-             name: str = "compose_arm") -> dict:
+             name: str = "compose_arm", prefill: str | None = None) -> dict:
     """One seed: train, compose, evaluate the ``policies`` (scratch is trained only when it is among them);
-    ``avoid_sets``: learner settings (``--set`` strings) for the avoid-obstacle constituent."""
+    ``avoid_sets``: learner settings (``--set`` strings) for the avoid-obstacle constituent; ``prefill``: a task
+    trained first (its default budget or ``steps``, this seed), whose whole replay, relabelled with each run's
+    reward, pre-fills the replay of reach-left, avoid-obstacle and the scratch run alike (``csql train
+    --prefill``), so the scratch run still has the constituents' total env steps plus the same shared data."""
     import torch
 
     torch.set_num_threads(threads)
     from composable_sql.algos import train_on_task
     from composable_sql.bounds_continuous import bound_report
     from composable_sql.compose import add_correction, clone_policy, compose, fit_composed_sampler
+    from composable_sql.prefill import relabelled
     from composable_sql.tasks import get_task, make_env
 
     n = steps or get_task(REACH).default_steps
     n_avoid = steps or get_task(AVOID).default_steps
     trained, wall = {}, {}
-    runs = [(REACH, n), (AVOID, n_avoid)] + ([(COMBINED, n + n_avoid)] if "scratch on combined" in policies else [])
+    runs = ([(prefill, steps or get_task(prefill).default_steps)] if prefill else []) + [(REACH, n), (AVOID, n_avoid)]
+    runs += [(COMBINED, n + n_avoid)] if "scratch on combined" in policies else []
     for task, budget in runs:
         t0 = time.perf_counter()
-        sets = list(avoid_sets) if task == AVOID else None
-        trained[task] = train_on_task(task, "sql", steps=budget, seed=seed, overrides=sets)
+        sets = list(avoid_sets) if task == AVOID else [f"state_sample={budget}"] if task == prefill else None
+        pre = relabelled(trained[prefill].replay_transitions, get_task(task)) if (
+            prefill and task != prefill) else None
+        trained[task] = train_on_task(task, "sql", steps=budget, seed=seed, overrides=sets, prefill=pre)
         wall[task] = round(time.perf_counter() - t0, 1)
         print(f"  seed {seed}: trained {task} ({budget} steps) in {wall[task]:.0f} s", flush=True)
     parts = [trained[REACH].policy, trained[AVOID].policy]
@@ -171,6 +183,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "seed": seed,
         "steps": dict(runs),
         "avoid_sets": list(avoid_sets),
+        "prefill": prefill,
         "train_wall_s": wall,
         "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "last": fit.curve[-1] if fit.curve else None},
         "bounds": bounds,
@@ -259,9 +272,9 @@ def merge(names: list[str], name: str) -> None:
     ids = [s["seed"] for s in seeds]
     if len(set(ids)) != len(ids):
         raise SystemExit(f"--merge: seeds repeat across {names}: {ids}")
-    keep = ("avoid_set", "policies", "fit_steps", "episodes", "greedy", "steps")
-    # runs from before --avoid-set / --policies existed ran with what are now their defaults
-    before = {"avoid_set": [], "policies": ",".join(POLICIES)}
+    keep = ("avoid_set", "prefill", "policies", "fit_steps", "episodes", "greedy", "steps")
+    # runs from before --avoid-set / --policies / --prefill existed ran with what are now their defaults
+    before = {"avoid_set": [], "policies": ",".join(POLICIES), "prefill": None}
 
     def setting(run: dict, key: str):
         return run["config"].get(key, before.get(key))
@@ -291,6 +304,10 @@ def main() -> None:
     ap.add_argument("--name", default="compose_arm")
     ap.add_argument("--avoid-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a learner setting for the avoid-obstacle constituent (repeatable), e.g. flat_weight=1")
+    ap.add_argument("--prefill", default=None, metavar="TASK",
+                    help="train TASK first (e.g. explore) and pre-fill the replay of each constituent (and of the "
+                         "scratch run) with all of its transitions relabelled with that run's reward (csql train "
+                         "--prefill)")
     ap.add_argument("--policies", default=",".join(POLICIES),
                     help="comma-separated subset of the policies to evaluate (default: all); the scratch policy "
                          "is trained only when 'scratch on combined' is among them")
@@ -311,9 +328,15 @@ def main() -> None:
         prepare(AVOID, "sql", steps=args.steps, overrides=list(args.avoid_set))
     except CsqlError as e:
         raise SystemExit(f"--avoid-set: {e}") from None
+    if args.prefill:
+        from composable_sql.tasks.robosuite_tasks import FAMILY
+
+        if args.prefill not in FAMILY:  # the same scene and spaces as the constituents
+            raise SystemExit(f"--prefill: {args.prefill!r} is not an arm family task ({', '.join(FAMILY)})")
     t0 = time.perf_counter()
     jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps, args.greedy,
-             tuple(args.avoid_set), chosen, args.name) for s in range(args.seed_start, args.seed_start + args.seeds)]
+             tuple(args.avoid_set), chosen, args.name, args.prefill)
+            for s in range(args.seed_start, args.seed_start + args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         seeds = list(pool.map(run_seed, *zip(*jobs, strict=True)))
     plot(seeds, RESULTS / f"{args.name}.png")

@@ -130,6 +130,9 @@ def train(
     record_every: Annotated[int, typer.Option(
         help="Write a Rerun recording of one evaluation episode every K env steps, at evaluation points, "
              "to recordings/<name>-seed<S>-step<t>.rrd (0: never).")] = 0,
+    prefill: Annotated[str | None, typer.Option(
+        help="Pre-fill the replay with this entry's stored transitions (name[@v], folder or .pt), relabelled "
+             "with the task's reward (arm family tasks; e.g. --prefill explore for avoid-obstacle).")] = None,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
     from composable_sql.algos import prepare, train_on_task
@@ -186,8 +189,20 @@ def train(
         check_writable(out, "--out", folder=True)
     loop = {k: v for k, v in loop_opts.items() if v is not None}
     run_args = (task, algo, steps, seed, alpha, set_, loop, device)
-    _, algo_obj, _, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
+    _, algo_obj, cfg, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
     env = make_env(task)  # for the card; made now, so that tasks that cannot be combined fail before any warning
+    rows = record = None
+    if prefill is not None:
+        from composable_sql.prefill import load_prefill
+
+        if resume is not None or algo_obj.action != "continuous":
+            raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled"
+                            if resume is not None else f"--prefill needs a continuous algo, not {algo!r}")
+        rows, record = load_prefill(prefill, reg if reg is not None else check_registry_root(None), spec, env,
+                                    cfg.replay_size)
+        out_console.print(f"pre-filled the replay with {record['transitions']} transitions of {record['ref']} "
+                          f"(task {record['task']}), relabelled with {task}'s reward", markup=False,
+                          highlight=False, soft_wrap=True)
     if algo_obj.replay and tcfg.steps <= tcfg.learning_starts:
         err_console.print(
             f"[yellow]warning:[/yellow] --steps {tcfg.steps} <= learning_starts {tcfg.learning_starts}: no gradient "
@@ -197,12 +212,15 @@ def train(
     n_steps = tcfg.steps
     on_eval = _recorder(record_every, task, spec, entry_name or (out.name if out else task), tcfg)
     if quiet:
-        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume, on_eval=on_eval)
+        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume, on_eval=on_eval, prefill=rows)
     else:
         with training_progress(n_steps, f"{algo} {task}") as bar:
-            result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume, on_eval=on_eval)
+            result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume, on_eval=on_eval,
+                                   prefill=rows)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, env, result, algo, command)
+    if record is not None:
+        card["prefill"] = record
     if reg is None:
         path = save_policy(out, result.policy, card, result.replay_states, overwrite=overwrite,
                            transitions=result.replay_transitions)

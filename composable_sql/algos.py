@@ -89,7 +89,7 @@ def resolve_device(device: str) -> str:
 
 
 def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress, checkpoint, resume, meta,
-                         on_eval=None):
+                         on_eval=None, prefill=None):
     """Run the shared replay loop for a built learner and keep the bounded replay samples."""
     if getattr(cfg, "flat_weight", 0.0) > 0:
         if spec.probe_states is None:
@@ -98,7 +98,7 @@ def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress
         learner.probe_states = spec.probe_states
     result, replay = train(
         learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
-        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta, on_eval=on_eval,
+        checkpoint=checkpoint, resume=resume, progress=progress, meta=meta, on_eval=on_eval, prefill=prefill,
     )
     states = replay.sample_states(tcfg.state_sample, np.random.default_rng(tcfg.seed))
     transitions = replay.sample_transitions(tcfg.state_sample, np.random.default_rng(tcfg.seed + 1))
@@ -106,7 +106,8 @@ def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress
 
 
 def _continuous_train(
-    learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta, on_eval=None
+    learner_cls, spec, cfg, tcfg: TrainConfig, env_fn, device, progress, checkpoint, resume, meta, on_eval=None,
+    prefill=None,
 ) -> TrainOutput:
     env = env_fn()
     if not isinstance(env.action_space, gym.spaces.Box):
@@ -114,7 +115,8 @@ def _continuous_train(
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     learner = learner_cls(obs_dim, act_dim, cfg, device, tcfg.seed)
-    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta, on_eval)
+    return train_replay_learner(learner, spec, cfg, tcfg, env_fn, progress, checkpoint, resume, meta, on_eval,
+                                prefill)
 
 
 def _sql_train(*args, **kwargs) -> TrainOutput:
@@ -191,12 +193,13 @@ def prepare(
 
 
 def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint=None, resume=None,
-                  on_eval=None, **kwargs) -> TrainOutput:
+                  on_eval=None, prefill=None, **kwargs) -> TrainOutput:
     """Train ``algo`` on the named task with its defaults; the library's main job.
 
     Takes ``prepare``'s arguments (steps, seed, alpha, overrides, train_overrides, device),
     plus a progress callback, checkpoint/resume paths and ``on_eval(t, policy)``, called after
-    each periodic evaluation (continuous algos only).
+    each periodic evaluation (continuous algos only); ``prefill``: relabelled transitions put in the replay
+    before the first step (``composable_sql.prefill.relabelled``; continuous algos, not with ``resume``).
     """
     from composable_sql.tasks import make_env
 
@@ -207,6 +210,12 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
         if algo_obj.action != "continuous":
             raise CsqlError(f"an evaluation callback (--record-every) needs a continuous algo, not {algo!r}")
         extra["on_eval"] = on_eval
+    if prefill is not None:
+        if algo_obj.action != "continuous":
+            raise CsqlError(f"--prefill needs a continuous algo, not {algo!r}")
+        if resume is not None:
+            raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled")
+        extra["prefill"] = prefill
     return algo_obj.train_fn(
         spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta, **extra
     )

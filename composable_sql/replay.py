@@ -44,6 +44,14 @@ class ReplayBuffer:
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def add_rows(self, rows: dict[str, np.ndarray]) -> None:
+        """Append N stored transitions (obs, act, rew, next_obs, terminated), e.g. a pre-fill. Each is marked
+        truncated: the rows are a shuffled sample, not episodes, so an n-step window that starts at one ends there
+        (``n_step_window``); the TD target bootstraps on truncated steps as usual (only ``terminated`` stops it)."""
+        for i in range(len(rows["obs"])):
+            self.add(rows["obs"][i], rows["act"][i], float(rows["rew"][i]), rows["next_obs"][i],
+                     bool(rows["terminated"][i]), True)
+
     def sample(
         self, batch: int, rng: np.random.Generator, device: torch.device, n_step: int = 1, gamma: float = 1.0,
         path: bool = False,

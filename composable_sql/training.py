@@ -81,11 +81,13 @@ def train(
     progress: ProgressFn | None = None,
     meta: dict | None = None,
     on_eval: Callable[[int, torch.nn.Module], None] | None = None,
+    prefill: dict[str, np.ndarray] | None = None,
 ) -> tuple[TrainResult, ReplayBuffer]:
     """Train ``learner`` for ``cfg.steps`` env steps in total (a resumed run continues).
 
     ``on_eval(t, policy)``, if given, is called after each evaluation (e.g. to write a recording);
-    its time counts as evaluation time.
+    its time counts as evaluation time. ``prefill``: transitions (obs, act, rew, next_obs, terminated) put in
+    the replay before the first step (``composable_sql.prefill``; not with ``resume``, whose replay holds them).
     """
     env, eval_env = env_fn(), env_fn()
     obs_dim = int(np.prod(env.observation_space.shape)) if env.observation_space.shape else 1
@@ -119,6 +121,8 @@ def train(
         ep_actions = [int(a) for a in saved] if discrete else list(saved)
         if t > cfg.steps:
             raise CsqlError(f"checkpoint is at step {t}, beyond the requested {cfg.steps} steps")
+    elif prefill is not None:
+        replay.add_rows(prefill)
     obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
     for a in ep_actions:  # re-simulate the interrupted episode to its current state
         obs, *_ = env.step(a)

@@ -141,4 +141,16 @@ def combined_spec(name: str, lookup) -> TaskSpec:
         train_overrides=dict(first.train_overrides),
         metrics=metrics if metric_fns else None,
         probe_states=first.probe_states,
+        relabel=_mean_relabel([s.relabel for s in specs]),
     )
+
+
+def _mean_relabel(parts: list):
+    """r_C = (1/n) sum_i r_i of stored transitions, when every constituent can relabel (else None)."""
+    if any(f is None for f in parts):
+        return None
+
+    def relabel(obs, act, next_obs):
+        return np.mean([f(obs, act, next_obs) for f in parts], 0).astype(np.float32)
+
+    return relabel

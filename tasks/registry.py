@@ -41,6 +41,10 @@ class TaskSpec:
     probe_states: Callable[[Any, Any], Any] | None = None
     """(obs batch [B, S] tensor, torch.Generator) -> [B, S] observations spread over the task's state space, for the
     learner's off-data flatness prior (``SQLConfig.flat_weight``); None: the task has none."""
+    relabel: Callable[[Any, Any, Any], Any] | None = None
+    """(obs [N, S], act [N, A], next_obs [N, S]) numpy arrays -> [N] float32: this task's reward of stored
+    transitions, so another entry's data can pre-fill a replay (``csql train --prefill``); exact where the reward
+    is a function of the transition. None: the task cannot relabel."""
 
 
 _TASKS: dict[str, TaskSpec] = {}

@@ -118,6 +118,30 @@ def explore_terms(eef: np.ndarray, vel: np.ndarray) -> dict[str, float]:
     }
 
 
+def task_terms(kind: str, axis: int | None, target: float | None, eef, vel, cube) -> dict[str, float]:
+    """The reward terms of a family task of ``kind`` at the state reached by a step (eef, its velocity, cube)."""
+    if kind == "reach":
+        return reach_terms(eef, axis, target)
+    if kind == "push":
+        return push_terms(eef, cube, axis, target)
+    if kind == "avoid":
+        return avoid_terms(column_clearance(eef))
+    return explore_terms(eef, vel)
+
+
+def stored_rewards(task: str) -> Callable:
+    """``TaskSpec.relabel`` of a family task: every reward is a function of the next observation
+    [eef, eef velocity, cube, cube - eef] (exact up to its float32 rounding)."""
+    kind, axis, target = FAMILY[task]
+
+    def relabel(obs, act, next_obs) -> np.ndarray:
+        rows = np.asarray(next_obs, np.float64)
+        return np.array([sum(task_terms(kind, axis, target, r[0:3], r[3:6], r[6:9]).values()) for r in rows],
+                        np.float32)
+
+    return relabel
+
+
 # -- the tasks -------------------------------------------------------------------------------
 # name -> (kind, axis, target value along the axis); reach targets the eef, push targets the cube
 FAMILY: dict[str, tuple[str, int | None, float | None]] = {
@@ -214,22 +238,19 @@ class ManipulationEnv(gym.Env):
         self.collided = self.collided or collision
         info = {"eef_pos": eef, "cube_pos": cube, "collision": bool(collision), "collided": self.collided,
                 "clearance": clearance}
+        terms = task_terms(self.kind, self.axis, self.target, eef, vel, cube)
         if self.kind == "reach":
-            terms = reach_terms(eef, self.axis, self.target)
             info["distance_to_target"] = abs(float(eef[self.axis]) - self.target)
             info["target"] = region_box(self.axis, self.target)[0]
             success = info["distance_to_target"] < REGION_HALF_WIDTH
         elif self.kind == "push":
-            terms = push_terms(eef, cube, self.axis, self.target)
             info["distance_to_target"] = abs(float(cube[self.axis]) - self.target)
             info["target"] = region_box(self.axis, self.target)[0]
             success = info["distance_to_target"] < REGION_HALF_WIDTH
         elif self.kind == "avoid":
-            terms = avoid_terms(clearance)
             # decided only when the episode has run its course: True at the horizon step if never collided
             success = self.t >= self.horizon and not self.collided
         else:
-            terms = explore_terms(eef, vel)
             success = False
         info["reward_terms"], info["success"] = terms, bool(success)
         return self._obs(eef, vel, cube), float(sum(terms.values())), False, False, info
@@ -300,4 +321,5 @@ def _factory(task: str) -> Callable[..., gym.Env]:
 
 for _name, (_kind, _axis, _target) in FAMILY.items():
     register_task(TaskSpec(name=_name, factory=_factory(_name), description=DESCRIPTIONS[_name],
-                           reward_terms=TERMS[_kind], default_steps=DEFAULT_STEPS[_kind], **DEFAULTS))
+                           reward_terms=TERMS[_kind], default_steps=DEFAULT_STEPS[_kind],
+                           relabel=stored_rewards(_name), **DEFAULTS))

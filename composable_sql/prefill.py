@@ -1,0 +1,60 @@
+"""Pre-filling a learner's replay with another entry's stored transitions, relabelled with this task's reward.
+
+``csql train --task avoid-obstacle --prefill explore`` trains avoid-obstacle with the transitions the
+``explore`` entry stored (``TrainConfig.state_sample`` of them) in its replay from the first step, their rewards
+recomputed by the task (``TaskSpec.relabel``: for the arm family the reward is a function of the next
+observation, so the relabelled data are exactly what the task would have paid). Off-policy soft Q-learning
+evaluates its own policy on any behaviour's data, so the Q-function then knows the states and actions the other
+skill visited (for an avoid skill: the column approached from every side, not only the ways its own policy
+leaves it; docs/manipulation.md). The env-step budget (``--steps``) counts this run's own steps only; the card
+records the source (``prefill``) so that a comparison can count its steps too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from composable_sql.errors import CsqlError
+from composable_sql.policy_io import TRANSITIONS_FILE
+from composable_sql.spaces import check_spaces
+
+
+def check_can_relabel(spec) -> None:
+    if spec.relabel is None:
+        raise CsqlError(f"--prefill: task {spec.name!r} cannot relabel stored transitions (its reward is not "
+                        "known as a function of them; the arm family tasks can)")
+
+
+def relabelled(transitions: dict[str, np.ndarray], spec) -> dict[str, np.ndarray]:
+    """(obs, act, next_obs, terminated) plus ``rew`` = the task's reward of each transition, float32 rows."""
+    check_can_relabel(spec)
+    obs, act, nxt = (np.asarray(transitions[k], np.float32) for k in ("obs", "act", "next_obs"))
+    rew = np.asarray(spec.relabel(obs, act, nxt), np.float32).reshape(-1)
+    if rew.shape != (len(obs),) or not np.isfinite(rew).all():
+        raise CsqlError(f"--prefill: task {spec.name!r} gave {rew.shape[0]} rewards for {len(obs)} transitions"
+                        if rew.shape != (len(obs),) else f"--prefill: task {spec.name!r} gave non-finite rewards")
+    term = np.asarray(transitions["terminated"], np.float32).reshape(-1)
+    return {"obs": obs, "act": act.reshape(len(obs), -1), "rew": rew, "next_obs": nxt, "terminated": term}
+
+
+def load_prefill(ref: str, registry, spec, env, replay_size: int) -> tuple[dict, dict]:
+    """The relabelled transitions of ``ref`` (registry ``name[@v]``, policy folder or ``.pt``) for ``spec``'s
+    replay, and the card's ``prefill`` record (ref, task, number, sha256 of the stored file).
+
+    Refused: a source storing no transitions, other spaces than the task's, a task that cannot relabel, and more
+    rows than the replay holds. (With n-step targets each pre-filled row is a 1-step window: ``add_rows``.)"""
+    from composable_sql.composition_entry import load_parent
+
+    check_can_relabel(spec)  # before loading anything
+    source = load_parent(ref, registry)
+    check_spaces(source.card, env, what=f"--prefill {ref}")
+    if source.transitions is None:
+        raise CsqlError(f"--prefill {ref}: it stores no transitions (train it with --set state_sample=N > 0)")
+    rows = relabelled(source.transitions, spec)
+    if len(rows["obs"]) > replay_size:
+        raise CsqlError(f"--prefill {ref}: {len(rows['obs'])} transitions do not fit the replay "
+                        f"(replay_size {replay_size})")
+    record = {"ref": source.ref, "task": source.card.get("task"), "transitions": len(rows["obs"]),
+              "env_steps": source.card.get("train_steps"),
+              "transitions_sha256": (source.card.get("files") or {}).get(TRANSITIONS_FILE)}
+    return rows, record
