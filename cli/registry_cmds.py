@@ -100,7 +100,7 @@ def show_cmd(
     table = Table("field", "value", title=escape(f"{card['name']}@{card['version']}"),
                   show_header=False)
     table.add_row("path", escape(str(path)))
-    for key in ("kind", "task", "algo", "reward_terms", "alpha", "gamma", "seed", "train_steps", "parents",
+    for key in ("kind", "task", "algo", "reward_terms", "alpha", "gamma", "seed", "train_steps", "prefill", "parents",
                 "policy_class", "networks", "metrics", "command", "created"):
         if card.get(key) not in (None, [], {}):
             value = card[key]

@@ -87,6 +87,8 @@ def test_train_with_prefill_records_the_source(explore_registry):
     assert card["prefill"] == {"ref": "explore@1", "task": "explore", "transitions": 100, "env_steps": 120,
                                "transitions_sha256": source["files"]["replay_transitions.safetensors"]}
     assert card["train_steps"] == 60  # its own env steps only
+    res = runner.invoke(_app(), ["registry", "show", "avoid-obstacle", "--registry", str(reg)])
+    assert res.exit_code == 0 and "prefill" in res.stdout and "explore@1" in res.stdout, res.output
 
 
 def test_an_unknown_prefill_source_is_one_line(explore_registry):
