@@ -193,11 +193,9 @@ def train(
     env = make_env(task)  # for the card; made now, so that tasks that cannot be combined fail before any warning
     rows = record = None
     if prefill is not None:
-        from composable_sql.prefill import load_prefill
+        from composable_sql.prefill import check_prefill_run, load_prefill
 
-        if resume is not None or algo_obj.action != "continuous":
-            raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled"
-                            if resume is not None else f"--prefill needs a continuous algo, not {algo!r}")
+        check_prefill_run(algo_obj.action, algo, resume)  # before the source is read
         rows, record = load_prefill(prefill, reg if reg is not None else check_registry_root(None), spec, env,
                                     cfg.replay_size)
         out_console.print(f"pre-filled the replay with {record['transitions']} transitions of {record['ref']} "

@@ -211,10 +211,9 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
             raise CsqlError(f"an evaluation callback (--record-every) needs a continuous algo, not {algo!r}")
         extra["on_eval"] = on_eval
     if prefill is not None:
-        if algo_obj.action != "continuous":
-            raise CsqlError(f"--prefill needs a continuous algo, not {algo!r}")
-        if resume is not None:
-            raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled")
+        from composable_sql.prefill import check_prefill_run
+
+        check_prefill_run(algo_obj.action, algo, resume)
         extra["prefill"] = prefill
     return algo_obj.train_fn(
         spec, cfg, tcfg, lambda: make_env(task), device, progress, checkpoint, resume, meta, **extra

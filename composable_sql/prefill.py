@@ -19,6 +19,14 @@ from composable_sql.policy_io import TRANSITIONS_FILE
 from composable_sql.spaces import check_spaces
 
 
+def check_prefill_run(action: str, algo: str, resume) -> None:
+    """A pre-fill needs a continuous (replay) algo and a fresh run: a resumed checkpoint's replay already holds it."""
+    if resume is not None:
+        raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled")
+    if action != "continuous":
+        raise CsqlError(f"--prefill needs a continuous algo, not {algo!r}")
+
+
 def check_can_relabel(spec) -> None:
     if spec.relabel is None:
         raise CsqlError(f"--prefill: task {spec.name!r} cannot relabel stored transitions (its reward is not "
@@ -30,9 +38,10 @@ def relabelled(transitions: dict[str, np.ndarray], spec) -> dict[str, np.ndarray
     check_can_relabel(spec)
     obs, act, nxt = (np.asarray(transitions[k], np.float32) for k in ("obs", "act", "next_obs"))
     rew = np.asarray(spec.relabel(obs, act, nxt), np.float32).reshape(-1)
-    if rew.shape != (len(obs),) or not np.isfinite(rew).all():
-        raise CsqlError(f"--prefill: task {spec.name!r} gave {rew.shape[0]} rewards for {len(obs)} transitions"
-                        if rew.shape != (len(obs),) else f"--prefill: task {spec.name!r} gave non-finite rewards")
+    if rew.shape != (len(obs),):
+        raise CsqlError(f"--prefill: task {spec.name!r} gave {rew.shape[0]} rewards for {len(obs)} transitions")
+    if not np.isfinite(rew).all():
+        raise CsqlError(f"--prefill: task {spec.name!r} gave non-finite rewards")
     term = np.asarray(transitions["terminated"], np.float32).reshape(-1)
     return {"obs": obs, "act": act.reshape(len(obs), -1), "rew": rew, "next_obs": nxt, "terminated": term}
 

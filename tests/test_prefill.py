@@ -10,7 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 from composable_sql.errors import CsqlError
-from composable_sql.prefill import relabelled
+from composable_sql.prefill import check_prefill_run, relabelled
 from composable_sql.replay import ReplayBuffer
 from composable_sql.tasks import get_task, make_env
 from tests.helpers import TINY_SQL
@@ -105,6 +105,8 @@ def test_prefill_with_resume_is_refused():
             "terminated": np.zeros(1)}
     with pytest.raises(CsqlError, match="already holds what was pre-filled"):
         train_on_task("avoid-obstacle", "sql", steps=10, prefill=rows, resume="x.ckpt")
+    with pytest.raises(CsqlError, match="needs a continuous algo, not 'soft-q'"):
+        check_prefill_run("discrete", "soft-q", None)
 
 
 def test_prefill_from_other_spaces_or_a_task_that_cannot_relabel_is_refused(explore_registry, tmp_path):
