@@ -212,7 +212,7 @@ class ManipulationEnv(gym.Env):
         self.scene = scene
         self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
-        self.t, self.collided = 0, False
+        self.t, self.collided, self.reached = 0, False, False
 
     # -- gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -220,7 +220,7 @@ class ManipulationEnv(gym.Env):
         fresh = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
         self.scene.rng.bit_generator.state = fresh.bit_generator.state  # in place: samplers hold this object
         self.scene.reset()
-        self.t, self.collided = 0, False
+        self.t, self.collided, self.reached = 0, False, False
         eef = self.scene.eef_pos()
         info = {"eef_pos": eef, "cube_pos": self.scene.cube_pos(), "collision": False, "success": False,
                 "clearance": column_clearance(eef)}
@@ -253,6 +253,9 @@ class ManipulationEnv(gym.Env):
         else:
             success = False
         info["reward_terms"], info["success"] = terms, bool(success)
+        if self.kind in ("reach", "push"):  # the target region was entered at some step of this episode
+            self.reached = self.reached or bool(success)
+            info["reached"] = self.reached
         return self._obs(eef, vel, cube), float(sum(terms.values())), False, False, info
 
     def close(self) -> None:
@@ -286,7 +289,13 @@ class ManipulationEnv(gym.Env):
 
 
 def manipulation_metrics(final_infos: list[dict]) -> dict:
-    """Collision rate (episodes that ever touched the column), final clearance and distance to target (m)."""
+    """Collision rate (episodes that ever touched the column), final clearance and distance to target (m).
+
+    Tasks with a target region add ``reached_rate`` (the region was entered at some step) and
+    ``reached_without_collision_rate`` (entered, and the column never touched: "reach while avoiding",
+    ``bench/compose_arm``'s success; the task's own ``success`` asks to be in the region at the last step).
+    A combined task's last info carries its first constituent's keys; the others are looked up in ``parts``.
+    """
     out = {
         "collision_rate": float(np.mean([bool(i.get("collided", False)) for i in final_infos])),
         "final_clearance": float(np.mean([float(i.get("clearance", np.nan)) for i in final_infos])),
@@ -294,7 +303,19 @@ def manipulation_metrics(final_infos: list[dict]) -> dict:
     dists = [float(i["distance_to_target"]) for i in final_infos if "distance_to_target" in i]
     if dists:
         out["final_distance_to_target"] = float(np.mean(dists))
+    reached = [_reached(i) for i in final_infos]
+    if final_infos and None not in reached:
+        collided = [bool(i.get("collided", False)) for i in final_infos]
+        out["reached_rate"] = float(np.mean(reached))
+        out["reached_without_collision_rate"] = float(np.mean(
+            [r and not c for r, c in zip(reached, collided, strict=True)]))
     return out
+
+
+def _reached(info: dict) -> bool | None:
+    """Whether every target region of the episode was entered (None: no part of the task has one)."""
+    flags = [bool(i["reached"]) for i in [info, *info.get("parts", {}).values()] if "reached" in i]
+    return all(flags) if flags else None
 
 
 DESCRIPTIONS = {

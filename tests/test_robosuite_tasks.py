@@ -225,3 +225,22 @@ def test_task_specs_declare_defaults_and_metrics():
                                  {"collided": False, "clearance": 0.05, "distance_to_target": 0.3}])
     assert m == {"collision_rate": 0.5, "final_clearance": pytest.approx(0.02),
                  "final_distance_to_target": pytest.approx(0.2)}
+    # reached (some step in the region) and reached while never colliding; a combined task's parts count too
+    reach = [{"collided": c, "clearance": 0.1, "reached": r} for c, r in ((True, True), (False, True), (False, False),
+                                                                          (False, True))]
+    m = rt.manipulation_metrics(reach)
+    assert m["reached_rate"] == 0.75 and m["reached_without_collision_rate"] == 0.5
+    combined = [{"collided": False, "clearance": 0.1, "parts": {"avoid-obstacle": {}, "reach-left": {"reached": r}}}
+                for r in (True, False)]
+    assert rt.manipulation_metrics(combined)["reached_without_collision_rate"] == 0.5
+    assert "reached_rate" not in rt.manipulation_metrics([{"collided": False, "clearance": 0.1}])  # avoid only
+
+
+def test_reached_stays_true_after_leaving_the_region(envs):
+    env = envs["reach-left"]
+    infos = drive_until_success(env, [FORWARD] * 12)
+    assert infos[-1]["success"] and infos[-1]["reached"] and not any(i["reached"] for i in infos[:-1])
+    after = [env.step(-LEFT)[4] for _ in range(10)]  # back out to the right
+    assert not after[-1]["success"] and after[-1]["reached"]
+    env.reset(seed=0)
+    assert env.step(np.zeros(3, np.float32))[4]["reached"] is False  # reset clears it
