@@ -20,7 +20,9 @@ The paper saw: avoid-only never finished, task-only collided every time, the com
 and succeeded in all trials. Goal: composition >= 90% success with <= 5% of episodes colliding.
 
     python bench/compose_arm.py --seeds 3 --jobs 2 --greedy 64
-    python bench/compose_arm.py --seeds 5 --jobs 5 --greedy 64 --prefill explore --no-record --name compose_arm_prefill
+    python bench/compose_arm.py --seeds 2 --jobs 2 --greedy 64 --prefill explore --name compose_arm_prefill01
+    python bench/compose_arm.py --merge compose_arm_prefill01,compose_arm_prefill23 --name compose_arm_prefill4
+(one process per core: a seed with the pre-fill takes ~20-30 minutes on this 2-core machine, all policies ~45)
 Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
 """
 
