@@ -244,3 +244,13 @@ def test_reached_stays_true_after_leaving_the_region(envs):
     assert not after[-1]["success"] and after[-1]["reached"]
     env.reset(seed=0)
     assert env.step(np.zeros(3, np.float32))[4]["reached"] is False  # reset clears it
+
+
+def test_a_combined_task_reports_reached_from_its_parts():
+    env = make_env("avoid-obstacle+reach-left")  # the last info's top level is avoid's, which has no region
+    env.reset(seed=0)
+    infos = [env.step(a)[4] for a in [FORWARD] * 12 + [LEFT] * 30]  # in front of the column, then left
+    assert "reached" not in infos[-1] and infos[-1]["parts"]["reach-left"]["reached"]
+    m = rt.manipulation_metrics([infos[-1], infos[0]])
+    assert m["reached_rate"] == 0.5 and m["reached_without_collision_rate"] == 0.5 and m["collision_rate"] == 0.0
+    env.close()
