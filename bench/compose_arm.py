@@ -255,8 +255,8 @@ def plot(seeds: list[dict], path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
     ax.set_title(f"rates over {len(seeds)} seeds (greedy where evaluated)", fontsize=9)
-    fig.suptitle("end-effector paths seen from above (seed 0, 10 episodes each; greedy acting where evaluated) "
-                 "on reach-left+avoid-obstacle")
+    fig.suptitle(f"end-effector paths seen from above (seed {seeds[0]['seed']}, 10 episodes each; greedy acting where "
+                 "evaluated) on reach-left+avoid-obstacle")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
