@@ -40,6 +40,8 @@ PartsFn = Callable[[Tensor, Tensor], Tensor]
 """obs [B, S], actions [B, M, A] -> the constituents' Q_i, [n, B, M] (reward units)."""
 
 BOUND_OUTPUTS = ("c_gap", "c_lemma1", "d_gap", "d_lemma1")
+MAX_BOUND_TRANSITIONS = 8000
+"""The bound figures use at most this many stored transitions (and states): a seeded random subset beyond."""
 
 
 def composition_steps_importance(
@@ -181,6 +183,7 @@ def bound_report(
     iterations: int = 30,
     steps_per_iteration: int = 50,
     seed: int = 0,
+    max_transitions: int | None = MAX_BOUND_TRANSITIONS,
 ) -> dict:
     """The bound figures of a continuous composed policy (reward units), as stored on its card.
 
@@ -189,9 +192,14 @@ def bound_report(
     and the global bounds; start_states [N0, S] (optional): where the fitted C and D are reported
     (else the transitions' first states). Keys: per-step term statistics, global bounds, fitted
     C/D at start states (mean over a ~ pi_Sigma, and max over sampled a), method and notes.
+    More than ``max_transitions`` transitions (or states): a random subset of that many (this seed) is
+    used, so the cost stays bounded when the constituents store their whole replays; the method says so.
     """
     dev = policy.device
     gen = torch.Generator(device=dev).manual_seed(seed)
+    offered = int(len(transitions["obs"]))
+    transitions = _random_rows(transitions, max_transitions, seed)
+    states = _random_rows({"obs": np.asarray(states)}, max_transitions, seed + 1)["obs"]
     w = list(policy.weights)
     unit_sum = math.isclose(sum(w), 1.0, rel_tol=1e-9)
     alpha, gamma = policy.alpha, policy.gamma
@@ -238,9 +246,18 @@ def bound_report(
         "global": glob,
         "fitted": fitted,
         "method": {"importance_samples": n_samples, "states": int(len(all_states)), "transitions": int(n_next),
-                   "start_states": int(len(o0)), **diag},
+                   "transitions_offered": offered, "start_states": int(len(o0)), **diag},
         "notes": notes,
     }
+
+
+def _random_rows(arrays: dict[str, np.ndarray], n: int | None, seed: int) -> dict[str, np.ndarray]:
+    """All rows when there are at most ``n`` (or ``n`` is None), else a seeded random ``n`` of them, order kept."""
+    rows = len(next(iter(arrays.values())))
+    if n is None or rows <= n:
+        return arrays
+    idx = np.sort(np.random.default_rng(seed).choice(rows, size=int(n), replace=False))
+    return {k: np.asarray(v)[idx] for k, v in arrays.items()}
 
 
 def _stats(x: np.ndarray) -> dict:

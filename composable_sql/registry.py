@@ -44,6 +44,8 @@ MAX_ENTRY_BYTES = 5_000_000
 """Default size limit of a saved entry; the replay-state sample is cut to stay under it."""
 CARD_ALLOWANCE_BYTES = 200_000
 """Room kept for card.json (curves, config) when sizing the replay-state sample."""
+TRANSITION_SHARE = 0.7
+"""The most of an entry's sample budget its transition sample may take (the replay states get the rest)."""
 STALE_TEMP_S = 24 * 3600
 """Temp folders older than this (left by killed saves) are swept on the next save."""
 
@@ -236,16 +238,22 @@ class Registry:
         so that the entry stays under ``max_entry_bytes``; the card's
         ``replay_state_sample`` then says how many rows were kept. ``transitions`` (optional
         obs/act/next_obs/terminated arrays, for the composition bounds) is stored as a second
-        payload (``policy_io.TRANSITIONS_FILE``); its size counts against the limit first.
+        payload (``policy_io.TRANSITIONS_FILE``); its size counts against the limit first, and it
+        is itself cut to a random ``TRANSITION_SHARE`` of what the limit leaves (a composed entry's
+        union of its parents' samples can be larger than either), recorded as ``replay_transition_sample``.
         """
         self.check_can_save(name)
+        transitions, transition_note = self._bounded_transitions(policy, transitions)
         states, sample_note = self._bounded_states(policy, replay_states, _nbytes(transitions))
-        meta = ("name", "version", "registry_schema", "policy_module", "replay_state_sample")
+        meta = ("name", "version", "registry_schema", "policy_module", "replay_state_sample",
+                "replay_transition_sample")
         full = {"name": name, "version": None, **{k: v for k, v in card.items() if k not in meta}}
         full["registry_schema"] = REGISTRY_SCHEMA
         full["policy_module"] = type(policy).__module__
         if sample_note:
             full["replay_state_sample"] = sample_note
+        if transition_note:
+            full["replay_transition_sample"] = transition_note
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:12]}"
         try:
@@ -278,6 +286,25 @@ class Registry:
             last = int(text) if text.isdigit() else 0
         return max([last, *self._versions_in(d)]) + 1
 
+    def _payload_budget(self, policy: torch.nn.Module) -> int:
+        """Bytes an entry may spend on its samples: the limit less the card allowance and the weights."""
+        weight_bytes = sum(t.numel() * t.element_size() for t in policy.state_dict().values())
+        return self.max_entry_bytes - CARD_ALLOWANCE_BYTES - weight_bytes
+
+    def _bounded_transitions(
+        self, policy: torch.nn.Module, transitions: dict[str, np.ndarray] | None
+    ) -> tuple[dict[str, np.ndarray] | None, dict]:
+        """At most ``TRANSITION_SHARE`` of the payload budget: a random subset of rows (order kept), else as is."""
+        if transitions is None or self.max_entry_bytes is None or not len(transitions["obs"]):
+            return transitions, {}
+        rows = len(transitions["obs"])
+        keep = max(0, int(self._payload_budget(policy) * TRANSITION_SHARE) // max(_nbytes(transitions) // rows, 1))
+        if keep >= rows:
+            return transitions, {}
+        idx = np.sort(np.random.default_rng(0).choice(rows, size=keep, replace=False))
+        note = {"kept": int(keep), "offered": int(rows), "max_entry_bytes": int(self.max_entry_bytes)}
+        return ({k: np.asarray(v)[idx] for k, v in transitions.items()} if keep else None), note
+
     def _bounded_states(
         self, policy: torch.nn.Module, states: np.ndarray | None, other_bytes: int = 0
     ) -> tuple[np.ndarray | None, dict]:
@@ -286,9 +313,8 @@ class Registry:
         states = np.asarray(states)
         if len(states) == 0:
             return states, {}
-        weight_bytes = sum(t.numel() * t.element_size() for t in policy.state_dict().values())
         row_bytes = max(states[0].nbytes, 1)
-        keep = max(0, (self.max_entry_bytes - CARD_ALLOWANCE_BYTES - weight_bytes - other_bytes) // row_bytes)
+        keep = max(0, (self._payload_budget(policy) - other_bytes) // row_bytes)
         if keep >= len(states):
             return states, {}
         note = {"kept": int(keep), "offered": int(len(states)), "max_entry_bytes": int(self.max_entry_bytes)}

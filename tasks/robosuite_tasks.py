@@ -328,9 +328,15 @@ DESCRIPTIONS = {
     "explore": "Panda: move the eef fast in any direction, inside the workspace box (for pretraining)",
 }
 
+STATE_SAMPLE = 25_000
+"""States and transitions a family entry stores: the whole replay of a default run with a 15 000-step pre-fill
+(reach 8000 + 15 000), so ``csql compose --correct`` fits the divergence correction on every transition the
+constituents saw (measured on seeds 0 and 6: corrected greedy success 0.56 / 0.30 on a 2000-row sample each, 0.90 /
+0.82 on the whole replays; docs/manipulation.md). The registry cuts a sample that would pass its size limit."""
 DEFAULTS = dict(
     horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics, probe_states=workspace_probe_states,
-    train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10},
+    train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10,
+                     "state_sample": STATE_SAMPLE},
 )
 DEFAULT_STEPS = {"reach": 8000, "avoid": 5000, "push": 15_000, "explore": 15_000}
 """Suggested training steps: reach and avoid measured (docs/manipulation.md); push and explore not tuned."""

@@ -204,6 +204,32 @@ def test_state_sample_is_cut_so_the_entry_stays_under_the_limit(tmp_path):
     assert "replay_state_sample" not in small.show(small.save("b", policy, {}, states(100)).ref)
 
 
+def test_an_oversized_transition_sample_is_cut_to_random_rows_and_the_states_get_the_rest(tmp_path):
+    from composable_sql.policy_io import load_replay_transitions
+    from composable_sql.registry import TRANSITION_SHARE
+
+    small = Registry(tmp_path / "r", max_entry_bytes=260_000)
+    policy = energy()
+    n = 20_000  # 28 bytes a row (obs 2, act 2, next_obs 2, terminated 1; float32): 560 kB offered
+    rows = np.arange(n, dtype=np.float32)
+    trans = {"obs": np.stack([rows, -rows], 1), "act": np.zeros((n, 2), np.float32),
+             "next_obs": np.stack([rows + 1, -rows], 1), "terminated": np.zeros(n, np.float32)}
+    entry = small.save("a", policy, {"kind": "trained"}, states(20_000), transitions=trans)
+    card = small.show("a")
+    kept = card["replay_transition_sample"]["kept"]
+    budget = 260_000 - 200_000 - sum(t.numel() * 4 for t in policy.state_dict().values())
+    assert kept == int(budget * TRANSITION_SHARE) // 28 and card["replay_transition_sample"]["offered"] == n
+    got = load_replay_transitions(entry.path)
+    first = got["obs"][:, 0]
+    assert len(first) == kept and np.all(np.diff(first) > 0)  # distinct rows, in their order
+    assert first[-1] > n / 2  # a random subset, not the first rows (a union's second parent survives)
+    np.testing.assert_array_equal(got["next_obs"][:, 0], first + 1)  # rows stay whole
+    assert 0 < card["replay_state_sample"]["kept"] < 20_000  # the states fill what is left
+    assert folder_size(entry.path) < 260_000
+    assert "replay_transition_sample" not in small.show(small.save("b", policy, {}, states(10), transitions={
+        k: v[:10] for k, v in trans.items()}).ref)
+
+
 def test_a_default_sized_trained_entry_is_far_under_5_mb(reg):
     """Default multigoal: 2x128 Q and sampler, 2000 replay states (measured: ~160 kB)."""
     entry = reg.save("multigoal", energy(hidden=(128, 128)), {"kind": "trained"}, states(2000))
