@@ -236,6 +236,17 @@ def test_task_specs_declare_defaults_and_metrics():
     assert "reached_rate" not in rt.manipulation_metrics([{"collided": False, "clearance": 0.1}])  # avoid only
 
 
+def test_reach_and_avoid_entries_store_their_whole_prefilled_replay_by_default():
+    """csql compose --correct fits C on the parents' stored transitions: with the explore pre-fill every one of them."""
+    from composable_sql.algos import prepare
+
+    for name in ("reach-left", "reach-right", "reach-forward", "avoid-obstacle", "reach-left+avoid-obstacle"):
+        tcfg = prepare(name)[3]
+        assert tcfg.state_sample == rt.STATE_SAMPLE
+        assert tcfg.state_sample >= tcfg.steps + get_task("explore").default_steps
+    assert prepare("reach-left", overrides=["state_sample=10"])[3].state_sample == 10  # --set still wins
+
+
 def test_reached_stays_true_after_leaving_the_region(envs):
     env = envs["reach-left"]
     infos = drive_until_success(env, [FORWARD] * 12)
