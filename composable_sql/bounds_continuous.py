@@ -34,6 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from composable_sql.networks import PairMLP
+from composable_sql.replay import random_rows
 from composable_sql.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob
 
 PartsFn = Callable[[Tensor, Tensor], Tensor]
@@ -198,8 +199,8 @@ def bound_report(
     dev = policy.device
     gen = torch.Generator(device=dev).manual_seed(seed)
     offered = int(len(transitions["obs"]))
-    transitions = _random_rows(transitions, max_transitions, seed)
-    states = _random_rows({"obs": np.asarray(states)}, max_transitions, seed + 1)["obs"]
+    transitions = random_rows(transitions, max_transitions, seed)
+    states = random_rows({"obs": np.asarray(states)}, max_transitions, seed + 1)["obs"]
     w = list(policy.weights)
     unit_sum = math.isclose(sum(w), 1.0, rel_tol=1e-9)
     alpha, gamma = policy.alpha, policy.gamma
@@ -249,15 +250,6 @@ def bound_report(
                    "transitions_offered": offered, "start_states": int(len(o0)), **diag},
         "notes": notes,
     }
-
-
-def _random_rows(arrays: dict[str, np.ndarray], n: int | None, seed: int) -> dict[str, np.ndarray]:
-    """All rows when there are at most ``n`` (or ``n`` is None), else a seeded random ``n`` of them, order kept."""
-    rows = len(next(iter(arrays.values())))
-    if n is None or rows <= n:
-        return arrays
-    idx = np.sort(np.random.default_rng(seed).choice(rows, size=int(n), replace=False))
-    return {k: np.asarray(v)[idx] for k, v in arrays.items()}
 
 
 def _stats(x: np.ndarray) -> dict:

@@ -35,6 +35,7 @@ from filelock import FileLock, Timeout
 
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.policy_io import CARD_FILE, load_policy, read_card, save_policy
+from composable_sql.replay import random_rows
 
 REGISTRY_SCHEMA = 1
 ENV_VAR = "CSQL_REGISTRY"
@@ -301,9 +302,8 @@ class Registry:
         keep = max(0, int(self._payload_budget(policy) * TRANSITION_SHARE) // max(_nbytes(transitions) // rows, 1))
         if keep >= rows:
             return transitions, {}
-        idx = np.sort(np.random.default_rng(0).choice(rows, size=keep, replace=False))
         note = {"kept": int(keep), "offered": int(rows), "max_entry_bytes": int(self.max_entry_bytes)}
-        return ({k: np.asarray(v)[idx] for k, v in transitions.items()} if keep else None), note
+        return (random_rows(transitions, keep, seed=0) if keep else None), note
 
     def _bounded_states(
         self, policy: torch.nn.Module, states: np.ndarray | None, other_bytes: int = 0

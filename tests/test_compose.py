@@ -180,6 +180,27 @@ def test_fitted_bound_iteration_reaches_the_known_fixed_point(terminated, want_c
     np.testing.assert_allclose(out, [want_c, 2 * want_c, want_d, 2 * want_d], atol=0.05)
 
 
+def test_the_bound_report_uses_a_seeded_random_subset_of_a_large_transition_sample():
+    from composable_sql.bounds_continuous import bound_report
+    from composable_sql.replay import random_rows
+
+    policy = ComposedPolicy(2, 2, [[8], [8]], [0.5, 0.5], 1.0, 0.5, sampler_hidden=(8,))
+    rng = np.random.default_rng(0)
+    n = 300
+    trans = {"obs": rng.uniform(-1, 1, (n, 2)), "act": rng.uniform(-1, 1, (n, 2)),
+             "next_obs": rng.uniform(-1, 1, (n, 2)), "terminated": np.zeros(n)}
+    kw = dict(n_samples=16, iterations=1, steps_per_iteration=1)
+    small = bound_report(policy, trans, trans["obs"], max_transitions=100, **kw)["method"]
+    assert (small["transitions"], small["transitions_offered"], small["states"]) == (100, n, 200)
+    assert bound_report(policy, trans, trans["obs"], max_transitions=None, **kw)["method"]["transitions"] == n
+    picked = random_rows(trans, 100, seed=0)
+    assert len(picked["obs"]) == 100 and all(len(v) == 100 for v in picked.values())
+    rows = [int(np.flatnonzero((trans["obs"] == o).all(1))[0]) for o in picked["obs"]]
+    assert rows == sorted(set(rows)) and rows[-1] > n / 2  # distinct, in order, not just the first rows
+    np.testing.assert_array_equal(picked["next_obs"], trans["next_obs"][rows])  # rows stay whole
+    assert random_rows(trans, n, seed=0) is trans
+
+
 # --------------------------------------------------------------------------- registry round trip
 def test_composed_entries_round_trip_through_the_registry_and_load_alone(tmp_path):
     torch.manual_seed(0)
