@@ -33,6 +33,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -117,12 +118,15 @@ def built_policies(parts: list, composed, summed, corrected, trained: dict) -> d
 
 def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None,
              greedy: int, avoid_sets: tuple[str, ...] = (), policies: tuple[str, ...] = POLICIES,
-             name: str = "compose_arm", prefill: str | None = None) -> dict:
+             name: str = "compose_arm", prefill: str | None = None, cache: str | None = None) -> dict:
     """One seed: train, compose, evaluate the ``policies`` (scratch is trained only when it is among them);
     ``avoid_sets``: learner settings (``--set`` strings) for the avoid-obstacle constituent; ``prefill``: a task
     trained first (its default budget or ``steps``, this seed), whose whole replay, relabelled with each run's
     reward, pre-fills the replay of reach-left, avoid-obstacle and the scratch run alike (``csql train
-    --prefill``), so the scratch run still has the constituents' total env steps plus the same shared data."""
+    --prefill``), so the scratch run still has the constituents' total env steps plus the same shared data;
+    ``cache``: a folder where each trained run is stored (``seed<N>/<task>``) and from where a later run with the same
+    settings loads it instead of training (training is deterministic per seed; ``cached_from`` names the commit that
+    trained it: clear the folder after changing the training code)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -137,14 +141,23 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     trained, wall = {}, {}
     runs = ([(prefill, steps or get_task(prefill).default_steps)] if prefill else []) + [(REACH, n), (AVOID, n_avoid)]
     runs += [(COMBINED, n + n_avoid)] if "scratch on combined" in policies else []
+    cached_from = {}
     for task, budget in runs:
         t0 = time.perf_counter()
         sets = list(avoid_sets) if task == AVOID else [f"state_sample={budget}"] if task == prefill else None
-        pre = relabelled(trained[prefill].replay_transitions, get_task(task)) if (
-            prefill and task != prefill) else None
-        trained[task] = train_on_task(task, "sql", steps=budget, seed=seed, overrides=sets, prefill=pre)
+        key = {"task": task, "steps": budget, "seed": seed, "sets": sets or [],
+               "prefill": prefill if task != prefill else None}
+        folder = None if cache is None else Path(cache) / f"seed{seed}" / task
+        trained[task], cached_from[task] = _cached_run(folder, key)
+        if trained[task] is None:
+            pre = relabelled(trained[prefill].replay_transitions, get_task(task)) if (
+                prefill and task != prefill) else None
+            trained[task] = train_on_task(task, "sql", steps=budget, seed=seed, overrides=sets, prefill=pre)
+            if folder is not None:
+                _store_run(folder, key, trained[task])
         wall[task] = round(time.perf_counter() - t0, 1)
-        print(f"  seed {seed}: trained {task} ({budget} steps) in {wall[task]:.0f} s", flush=True)
+        how = f"loaded from {folder} (trained by {cached_from[task]})" if cached_from[task] else "trained"
+        print(f"  seed {seed}: {how} {task} ({budget} steps) in {wall[task]:.0f} s", flush=True)
     parts = [trained[REACH].policy, trained[AVOID].policy]
     states = np.concatenate([trained[REACH].replay_states, trained[AVOID].replay_states])
     composed = compose(parts, seed=seed)
@@ -187,6 +200,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "avoid_sets": list(avoid_sets),
         "prefill": prefill,
         "train_wall_s": wall,
+        "cached_from": {k: v for k, v in cached_from.items() if v},
         "fit": {"steps": fit_steps, "wall_s": round(fit_wall, 1), "last": fit.curve[-1] if fit.curve else None},
         "bounds": bounds,
         "bounds_wall_s": round(bounds_wall, 1),
@@ -196,6 +210,29 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "recordings": recordings,
         "_paths": {k: v["paths"][:10] for k, v in evals.items()},
     }
+
+
+def _cached_run(folder: Path | None, key: dict) -> tuple[SimpleNamespace | None, str | None]:
+    """A run stored by an earlier ``--cache`` bench run with the same settings ``key``: (run, the git commit
+    that trained it); (None, None) when there is none. A folder holding another run's settings is refused."""
+    if folder is None or not (folder / "card.json").is_file():
+        return None, None
+    from composable_sql.policy_io import load_policy, load_replay_states, load_replay_transitions
+
+    policy, card = load_policy(folder)
+    if card.get("bench_cache_key") != key:
+        raise SystemExit(f"--cache: {folder} holds another run ({card.get('bench_cache_key')}, not {key}); "
+                         "use another --cache folder")
+    run = SimpleNamespace(policy=policy, replay_states=load_replay_states(folder),
+                          replay_transitions=load_replay_transitions(folder))
+    return run, str(card.get("code_version", {}).get("git_commit") or "an unknown commit")
+
+
+def _store_run(folder: Path, key: dict, out) -> None:
+    from composable_sql.policy_io import save_policy
+
+    save_policy(folder, out.policy, {"task": key["task"], "bench_cache_key": key}, out.replay_states,
+                transitions=out.replay_transitions)
 
 
 def _record(policy, label: str, greedy: int, name: str = "compose_arm") -> str:
@@ -313,6 +350,9 @@ def main() -> None:
     ap.add_argument("--policies", default=",".join(POLICIES),
                     help="comma-separated subset of the policies to evaluate (default: all); the scratch policy "
                          "is trained only when 'scratch on combined' is among them")
+    ap.add_argument("--cache", default=None, metavar="DIR",
+                    help="store each trained run in DIR/seed<N>/<task> and load it from there when a later run has "
+                         "the same settings (deterministic per seed: the same policies, without the training time)")
     ap.add_argument("--merge", default=None, metavar="A,B",
                     help="merge earlier runs' JSONs (bench/results/A.json, ...) into --name: seeds concatenated, "
                          "summary recomputed over all of them (the JSON only; each run keeps its own figure)")
@@ -337,7 +377,7 @@ def main() -> None:
             raise SystemExit(f"--prefill: {args.prefill!r} is not an arm family task ({', '.join(FAMILY)})")
     t0 = time.perf_counter()
     jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps, args.greedy,
-             tuple(args.avoid_set), chosen, args.name, args.prefill)
+             tuple(args.avoid_set), chosen, args.name, args.prefill, args.cache)
             for s in range(args.seed_start, args.seed_start + args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         seeds = list(pool.map(run_seed, *zip(*jobs, strict=True)))

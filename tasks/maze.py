@@ -96,7 +96,7 @@ def parse_layout(lines: list[str], source: str, first_row: int = 0) -> MazeLayou
         if len(line) != width:
             raise CsqlError(
                 f"maze {source}: ragged rows: row {r + 1} has {len(line)} characters, "
-                f"row {first_row + 1} has {width}"
+                f"row {first_row + 1} has {width} (trailing spaces not counted)"
             )
         for c, ch in enumerate(line):
             if ch not in CHARS:

@@ -296,3 +296,32 @@ def test_compose_arm_evaluates_the_scratch_policy_not_its_training_output():
     assert list(built) == list(ca.POLICIES) and built["scratch on combined"] == "scratch-policy"
     assert built["reach-left alone"] == "reach" and built["composed + correction"] == "corrected"
     assert ca.built_policies(["reach", "avoid"], "mean", "sum", "corrected", {})["scratch on combined"] is None
+
+
+def test_compose_arm_cache_gives_back_the_stored_run_and_refuses_another_runs_folder(tmp_path):
+    """``--cache``: a run stored under its settings loads back whole (weights, states, transitions); a folder that
+    holds a run with other settings is refused in one line, not silently reused."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import bench.compose_arm as ca
+    from composable_sql.policy import EnergyPolicy
+    from composable_sql.policy_io import read_card
+
+    torch.manual_seed(0)
+    policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
+    states = np.arange(12, dtype=np.float32).reshape(6, 2)
+    trans = {"obs": states, "act": states[:, ::-1].copy(), "next_obs": states + 1, "terminated": np.zeros(6)}
+    key = {"task": "reach-left", "steps": 100, "seed": 3, "sets": [], "prefill": "explore"}
+    folder = tmp_path / "seed3" / "reach-left"
+    assert ca._cached_run(folder, key) == (None, None)
+    ca._store_run(folder, key, SimpleNamespace(policy=policy, replay_states=states, replay_transitions=trans))
+    run, commit = ca._cached_run(folder, key)
+    assert commit == (read_card(folder)["code_version"]["git_commit"] or "an unknown commit")
+    for name, value in policy.state_dict().items():
+        assert torch.equal(run.policy.state_dict()[name], value)
+    np.testing.assert_array_equal(run.replay_states, states)
+    np.testing.assert_array_equal(run.replay_transitions["next_obs"], states + 1)
+    with pytest.raises(SystemExit, match="holds another run"):
+        ca._cached_run(folder, {**key, "steps": 200})
