@@ -22,6 +22,7 @@ and succeeded in all trials. Goal: composition >= 90% success with <= 5% of epis
     python bench/compose_arm.py --seeds 3 --jobs 2 --greedy 64
     python bench/compose_arm.py --seeds 2 --jobs 2 --greedy 64 --prefill explore --name compose_arm_prefill01
     python bench/compose_arm.py --merge compose_arm_prefill01,compose_arm_prefill23 --name compose_arm_prefill4
+    python bench/compose_arm.py --seeds 2 --prefill explore --cache /tmp/arm_runs   # a rerun loads the trained runs
 (one process per core: a seed with the pre-fill takes ~20-30 minutes on this 2-core machine, all policies ~45)
 Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
 """
@@ -246,8 +247,10 @@ def _record(policy, label: str, greedy: int, name: str = "compose_arm") -> str:
 
 
 def summarize(seeds: list[dict]) -> dict:
+    """Means over seeds of each evaluation that every seed has (merged runs may have evaluated different
+    ``--policies``: only the shared ones are summarized), per-seed rates and the goal check."""
     out = {}
-    for label in seeds[0]["eval"]:
+    for label in (k for k in seeds[0]["eval"] if all(k in s["eval"] for s in seeds)):
         rows = [s["eval"][label] for s in seeds]
         out[label] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         out[label]["per_seed_success"] = [r["success_rate"] for r in rows]
@@ -300,7 +303,8 @@ def plot(seeds: list[dict], path: Path) -> None:
 
 
 def merge(names: list[str], name: str) -> None:
-    """One JSON from several runs of the same setting on disjoint seeds (e.g. --seed-start 3 after seeds 0-2)."""
+    """One JSON from several runs of the same setting on disjoint seeds (e.g. --seed-start 3 after seeds 0-2); runs
+    that evaluated different ``--policies`` merge into a summary of the policies they all evaluated."""
     import json
 
     missing = [n for n in names if not (RESULTS / f"{n}.json").is_file()]
@@ -311,7 +315,7 @@ def merge(names: list[str], name: str) -> None:
     ids = [s["seed"] for s in seeds]
     if len(set(ids)) != len(ids):
         raise SystemExit(f"--merge: seeds repeat across {names}: {ids}")
-    keep = ("avoid_set", "prefill", "policies", "fit_steps", "episodes", "greedy", "steps")
+    keep = ("avoid_set", "prefill", "fit_steps", "episodes", "greedy", "steps")  # --policies may differ
     # runs from before --avoid-set / --policies / --prefill existed ran with what are now their defaults
     before = {"avoid_set": [], "policies": ",".join(POLICIES), "prefill": None}
 
@@ -322,8 +326,12 @@ def merge(names: list[str], name: str) -> None:
         diff = [k for k in keep if setting(r, k) != setting(runs[0], k)]
         if diff:
             raise SystemExit(f"--merge: the runs differ in {diff}")
+    shared = [p for p in POLICIES if all(p in setting(r, "policies").split(",") for r in runs)]
+    if not shared:
+        raise SystemExit(f"--merge: the runs evaluated no policy in common ({[setting(r, 'policies') for r in runs]})")
+    config = {**runs[0]["config"], "policies": ",".join(shared)}
     payload = {"benchmark": "compose_arm", "command": command(), "merged": {n: r["command"] for n, r in zip(
-        names, runs, strict=True)}, "machine": [r["machine"] for r in runs], "config": runs[0]["config"],
+        names, runs, strict=True)}, "machine": [r["machine"] for r in runs], "config": config,
         "wall_s": sum(r["wall_s"] for r in runs), "summary": summarize(seeds), "seeds": seeds}
     print(f"wrote {write_json(name, payload)}")
 

@@ -282,6 +282,20 @@ def test_compose_arm_merge_recomputes_the_summary_over_all_seeds_and_refuses_rep
                                                                  "policies": ",".join(ca.POLICIES)})))
     ca.merge(["old", "new"], "m3")
     assert json.loads((tmp_path / "m3.json").read_text())["summary"]["composed [greedy]"]["success_rate"] == 0.5
+    # runs that evaluated different --policies: the summary covers the evaluations they share
+    wide = run([8], 0.8, {"episodes": 50, "avoid_set": [], "policies": "composed,composed + correction"})
+    wide["seeds"][0]["eval"]["composed + correction [greedy]"] = {"success_rate": 1.0, "collision_rate": 0.0}
+    (tmp_path / "wide.json").write_text(json.dumps(wide))
+    (tmp_path / "narrow.json").write_text(json.dumps(run([9], 0.4, {"episodes": 50, "avoid_set": [],
+                                                                    "policies": "composed"})))
+    ca.merge(["wide", "narrow"], "m4")
+    out = json.loads((tmp_path / "m4.json").read_text())
+    assert set(out["summary"]) == {"composed [greedy]", "goal_met"} and out["config"]["policies"] == "composed"
+    assert out["summary"]["composed [greedy]"]["success_rate"] == pytest.approx(0.6)
+    (tmp_path / "other.json").write_text(json.dumps(run([10], 0.4, {"episodes": 50, "avoid_set": [],
+                                                                    "policies": "reach-left alone"})))
+    with pytest.raises(SystemExit, match="no policy in common"):
+        ca.merge(["narrow", "other"], "m5")
 
 
 
