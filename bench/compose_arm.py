@@ -119,7 +119,8 @@ def built_policies(parts: list, composed, summed, corrected, trained: dict) -> d
 
 def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: bool, steps: int | None,
              greedy: int, avoid_sets: tuple[str, ...] = (), policies: tuple[str, ...] = POLICIES,
-             name: str = "compose_arm", prefill: str | None = None, cache: str | None = None) -> dict:
+             name: str = "compose_arm", prefill: str | None = None, cache: str | None = None,
+             steps_scale: float = 1.0) -> dict:
     """One seed: train, compose, evaluate the ``policies`` (scratch is trained only when it is among them);
     ``avoid_sets``: learner settings (``--set`` strings) for the avoid-obstacle constituent; ``prefill``: a task
     trained first (its default budget or ``steps``, this seed), whose whole replay, relabelled with each run's
@@ -137,8 +138,8 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     from composable_sql.prefill import relabelled
     from composable_sql.tasks import get_task, make_env
 
-    n = steps or get_task(REACH).default_steps
-    n_avoid = steps or get_task(AVOID).default_steps
+    n = steps or round(steps_scale * get_task(REACH).default_steps)  # --steps-scale: the constituents only
+    n_avoid = steps or round(steps_scale * get_task(AVOID).default_steps)
     trained, wall = {}, {}
     runs = ([(prefill, steps or get_task(prefill).default_steps)] if prefill else []) + [(REACH, n), (AVOID, n_avoid)]
     runs += [(COMBINED, n + n_avoid)] if "scratch on combined" in policies else []
@@ -148,7 +149,7 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         sets = list(avoid_sets) if task == AVOID else [f"state_sample={budget}"] if task == prefill else None
         key = {"task": task, "steps": budget, "seed": seed, "sets": sets or [],
                "prefill": prefill if task != prefill else None}
-        folder = None if cache is None else Path(cache) / f"seed{seed}" / task
+        folder = None if cache is None else Path(cache) / f"seed{seed}" / cache_folder_name(key)
         trained[task], cached_from[task] = _cached_run(folder, key)
         if trained[task] is None:
             pre = relabelled(trained[prefill].replay_transitions, get_task(task)) if (
@@ -211,6 +212,15 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
         "recordings": recordings,
         "_paths": {k: v["paths"][:10] for k, v in evals.items()},
     }
+
+
+def cache_folder_name(key: dict) -> str:
+    """``<task>-<steps>-<8 hex of the settings' hash>``: runs of one task with other settings sit side by side."""
+    import hashlib
+    import json
+
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{key['task']}-{key['steps']}-{digest}"
 
 
 def _cached_run(folder: Path | None, key: dict) -> tuple[SimpleNamespace | None, str | None]:
@@ -315,9 +325,9 @@ def merge(names: list[str], name: str) -> None:
     ids = [s["seed"] for s in seeds]
     if len(set(ids)) != len(ids):
         raise SystemExit(f"--merge: seeds repeat across {names}: {ids}")
-    keep = ("avoid_set", "prefill", "fit_steps", "episodes", "greedy", "steps")  # --policies may differ
+    keep = ("avoid_set", "prefill", "fit_steps", "episodes", "greedy", "steps", "steps_scale")  # --policies may differ
     # runs from before --avoid-set / --policies / --prefill existed ran with what are now their defaults
-    before = {"avoid_set": [], "policies": ",".join(POLICIES), "prefill": None}
+    before = {"avoid_set": [], "policies": ",".join(POLICIES), "prefill": None, "steps_scale": 1.0}
 
     def setting(run: dict, key: str):
         return run["config"].get(key, before.get(key))
@@ -326,7 +336,7 @@ def merge(names: list[str], name: str) -> None:
         diff = [k for k in keep if setting(r, k) != setting(runs[0], k)]
         if diff:
             raise SystemExit(f"--merge: the runs differ in {diff}")
-    shared = [p for p in POLICIES if all(p in setting(r, "policies").split(",") for r in runs)]
+    shared = [p for p in POLICIES if all(p in [x.strip() for x in setting(r, "policies").split(",")] for r in runs)]
     if not shared:
         raise SystemExit(f"--merge: the runs evaluated no policy in common ({[setting(r, 'policies') for r in runs]})")
     config = {**runs[0]["config"], "policies": ",".join(shared)}
@@ -341,6 +351,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--seed-start", type=int, default=0, help="first seed (seed-start ... seed-start + seeds - 1)")
     ap.add_argument("--steps", type=int, default=None, help="env steps per constituent (default: task default)")
+    ap.add_argument("--steps-scale", type=float, default=1.0,
+                    help="each constituent's task-default budget times this (the --prefill task keeps its default; "
+                         "the scratch run gets the constituents' sum); ignored with --steps")
     ap.add_argument("--fit-steps", type=int, default=500, help="composed-sampler fit steps (csql compose's default)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
@@ -367,6 +380,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.merge:
         return merge([x.strip() for x in args.merge.split(",")], args.name)
+    if not args.steps_scale > 0:
+        raise SystemExit(f"--steps-scale must be > 0 (got {args.steps_scale})")
     chosen = tuple(p.strip() for p in args.policies.split(","))
     unknown = [p for p in chosen if p not in POLICIES]
     if unknown:
@@ -385,7 +400,7 @@ def main() -> None:
             raise SystemExit(f"--prefill: {args.prefill!r} is not an arm family task ({', '.join(FAMILY)})")
     t0 = time.perf_counter()
     jobs = [(s, args.fit_steps, args.episodes, args.threads, args.record, args.steps, args.greedy,
-             tuple(args.avoid_set), chosen, args.name, args.prefill, args.cache)
+             tuple(args.avoid_set), chosen, args.name, args.prefill, args.cache, args.steps_scale)
             for s in range(args.seed_start, args.seed_start + args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         seeds = list(pool.map(run_seed, *zip(*jobs, strict=True)))
