@@ -126,9 +126,9 @@ def run_seed(seed: int, fit_steps: int, episodes: int, threads: int, record: boo
     trained first (its default budget or ``steps``, this seed), whose whole replay, relabelled with each run's
     reward, pre-fills the replay of reach-left, avoid-obstacle and the scratch run alike (``csql train
     --prefill``), so the scratch run still has the constituents' total env steps plus the same shared data;
-    ``cache``: a folder where each trained run is stored (``seed<N>/<task>``) and from where a later run with the same
-    settings loads it instead of training (training is deterministic per seed; ``cached_from`` names the commit that
-    trained it: clear the folder after changing the training code)."""
+    ``cache``: a folder where each trained run is stored (``seed<N>/<task>-<steps>-<hash>``) and from where a later
+    run with the same settings loads it instead of training (training is deterministic per seed; ``cached_from``
+    names the commit that trained it: clear the folder after changing the training code)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -372,14 +372,17 @@ def main() -> None:
                     help="comma-separated subset of the policies to evaluate (default: all); the scratch policy "
                          "is trained only when 'scratch on combined' is among them")
     ap.add_argument("--cache", default=None, metavar="DIR",
-                    help="store each trained run in DIR/seed<N>/<task> and load it from there when a later run has "
-                         "the same settings (deterministic per seed: the same policies, without the training time)")
+                    help="store each trained run in DIR/seed<N>/<task>-<steps>-<hash> and load it from there when a "
+                         "later run has the same settings (deterministic per seed: the same policies, without the "
+                         "training time)")
     ap.add_argument("--merge", default=None, metavar="A,B",
                     help="merge earlier runs' JSONs (bench/results/A.json, ...) into --name: seeds concatenated, "
                          "summary recomputed over all of them (the JSON only; each run keeps its own figure)")
     args = ap.parse_args()
     if args.merge:
         return merge([x.strip() for x in args.merge.split(",")], args.name)
+    if args.cache and Path(args.cache).exists() and not Path(args.cache).is_dir():
+        raise SystemExit(f"--cache: {args.cache} is a file, not a folder")
     if not args.steps_scale > 0:
         raise SystemExit(f"--steps-scale must be > 0 (got {args.steps_scale})")
     chosen = tuple(p.strip() for p in args.policies.split(","))
