@@ -228,14 +228,18 @@ def _cached_run(folder: Path | None, key: dict) -> tuple[SimpleNamespace | None,
     that trained it); (None, None) when there is none. A folder holding another run's settings is refused."""
     if folder is None or not (folder / "card.json").is_file():
         return None, None
+    from composable_sql.errors import CsqlError
     from composable_sql.policy_io import load_policy, load_replay_states, load_replay_transitions
 
-    policy, card = load_policy(folder)
+    try:
+        policy, card = load_policy(folder)
+        states, transitions = load_replay_states(folder), load_replay_transitions(folder)
+    except CsqlError as e:  # a damaged or hand-edited cache folder: one line, not a worker's traceback
+        raise SystemExit(f"--cache: {e}") from None
     if card.get("bench_cache_key") != key:
         raise SystemExit(f"--cache: {folder} holds another run ({card.get('bench_cache_key')}, not {key}); "
                          "use another --cache folder")
-    run = SimpleNamespace(policy=policy, replay_states=load_replay_states(folder),
-                          replay_transitions=load_replay_transitions(folder))
+    run = SimpleNamespace(policy=policy, replay_states=states, replay_transitions=transitions)
     return run, str(card.get("code_version", {}).get("git_commit") or "an unknown commit")
 
 

@@ -339,6 +339,10 @@ def test_compose_arm_cache_gives_back_the_stored_run_and_refuses_another_runs_fo
     np.testing.assert_array_equal(run.replay_transitions["next_obs"], states + 1)
     with pytest.raises(SystemExit, match="holds another run"):
         ca._cached_run(folder, {**key, "steps": 200})
+    (folder / "weights.safetensors").write_bytes(b"damaged")  # a damaged folder: one line, the files left as they are
+    with pytest.raises(SystemExit, match="^--cache: "):
+        ca._cached_run(folder, key)
+    assert (folder / "weights.safetensors").read_bytes() == b"damaged"
     # the bench names each run's folder by its settings, so runs with other budgets sit side by side
     assert ca.cache_folder_name(key) == ca.cache_folder_name(dict(reversed(key.items())))
     assert ca.cache_folder_name(key).startswith("reach-left-100-")
