@@ -131,6 +131,11 @@ def start_states(task: str, n: int = 32, seed: int = 0) -> np.ndarray:
     return np.stack([np.asarray(env.reset(seed=seed + i)[0], np.float32).reshape(-1) for i in range(n)])
 
 
+CORRECTED_FIT_LR = 3e-4
+"""Sampler-fit learning rate with ``--correct``: the one bench/compose_arm's corrected compositions were measured
+with (``fit_composed_sampler``'s default), so ``csql compose --correct`` builds the policy the benchmark scored."""
+
+
 def compose_entry(
     parents: list[Parent],
     weights: list[float] | None = None,
@@ -139,7 +144,7 @@ def compose_entry(
     seed: int = 0,
     batch: int = 128,
     kernel_particles: int = 16,
-    lr: float = 1e-3,
+    lr: float | None = None,
     bounds: bool = True,
     eval_episodes: int = 20,
     command: str = "",
@@ -153,8 +158,10 @@ def compose_entry(
     The card is kind ``composed`` with ``parents`` (ref, task, weight, the sha256 of its weights file; None for a
     ``.pt`` parent), ``weights``, ``fit``, ``bounds`` (reward units) and ``metrics`` (evaluation on the combined
     task, when it resolves).
-    correct: fit the divergence correction C on the parents' stored transitions before the sampler
-    (``compose.add_correction``; the energy becomes Q_Sigma - C); its diagnostics go to ``correction``.
+    lr: the sampler fit's learning rate (None: 1e-3, or ``CORRECTED_FIT_LR`` with ``correct``).
+    correct: fit the divergence correction C on the parents' stored transitions (``compose.add_correction``; the
+    energy becomes Q_Sigma - C; its diagnostics go to ``correction``), on the schedule ``bench/compose_arm``
+    measured: ``fit_steps`` sampler steps on Q_Sigma, then C, then ``fit_steps`` more on Q_Sigma - C.
     """
     cards = [p.card for p in parents]
     check_compatible(cards, [p.ref for p in parents])
@@ -181,11 +188,17 @@ def compose_entry(
                  "(--correct fits a C for this composition)"
                  for p in parents if getattr(p.policy, "correction", None) is not None]
         policy = compose(policies, w, warm_start=warm_start, seed=seed)
-        if correct:
+        lr = (CORRECTED_FIT_LR if correct else 1e-3) if lr is None else lr
+        fit_states = states if states is not None else np.zeros((0, 1))
+        pre_steps, pre_wall = 0, 0.0
+        if correct:  # bench/compose_arm's order: the sampler on Q_Sigma, C, then the sampler on Q_Sigma - C
+            _check_transitions(parents)  # before any fit
+            pre = fit_composed_sampler(policy, fit_states, fit_steps, batch, kernel_particles, lr=lr, seed=seed)
+            pre_steps, pre_wall = pre.steps, pre.wall_s
             correction = _correct(policy, parents, seed, correction_iterations)
-        fit = fit_composed_sampler(policy, states if states is not None else np.zeros((0, 1)), fit_steps, batch,
-                                   kernel_particles, lr=lr, seed=seed)
-        fit_info = {"steps": fit.steps, "wall_s": round(fit.wall_s, 3), "batch": batch,
+        fit = fit_composed_sampler(policy, fit_states, fit_steps, batch, kernel_particles, lr=lr, seed=seed)
+        fit_info = {"steps": fit.steps, "steps_before_correction": pre_steps, "batch": batch,
+                    "wall_s": round(fit.wall_s + pre_wall, 3),
                     "kernel_particles": kernel_particles, "lr": lr, "states": 0 if states is None else len(states),
                     "warm_start": None if warm_start is None else parents[warm_start].ref, "curve": fit.curve}
         bound = continuous_bound_report(policy, parents, states, task, seed, bound_iterations) if bounds else None
@@ -239,14 +252,18 @@ def _union_transitions(parents: list[Parent]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([np.asarray(t[k]) for t in have]) for k in ("obs", "act", "next_obs", "terminated")}
 
 
-def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:
-    """Fit and attach the divergence correction on the union of the parents' transitions; its card record."""
-    from composable_sql.compose import add_correction
-
+def _check_transitions(parents: list[Parent]) -> None:
     missing = [p.ref for p in parents if p.transitions is None]
     if missing:
         raise CsqlError(f"--correct needs every parent's transition sample; {', '.join(missing)} stores none "
                         "(train it with csql train to get one)")
+
+
+def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:
+    """Fit and attach the divergence correction on the union of the parents' transitions; its card record."""
+    from composable_sql.compose import add_correction
+
+    _check_transitions(parents)
     diag = add_correction(policy, _union_transitions(parents), seed=seed, iterations=iterations)
     return {**diag, "method": "divergence correction (composable_sql.correction): energy Q_Sigma - C, "
                               "C fitted on the parents' stored transitions, 0 env steps"}

@@ -271,6 +271,28 @@ def _app():
     return app
 
 
+def _assert_same_as_bench_compose_arm(reg, parents: list[str], entry: str, fit_steps: int, iterations: int) -> None:
+    """``csql compose --correct`` builds the policy bench/compose_arm scores: its sequence of calls (compose, fit on
+    Q_Sigma, clone, add_correction, fit on Q_Sigma - C; seed 0) on the same parents gives the same parameters."""
+    from composable_sql.compose import add_correction, clone_policy
+    from composable_sql.composition_entry import load_parent
+
+    loaded = [load_parent(r, reg) for r in parents]
+    states = np.concatenate([p.states for p in loaded])
+    trans = {k: np.concatenate([p.transitions[k] for p in loaded]) for k in ("obs", "act", "next_obs", "terminated")}
+    bench = compose([p.policy for p in loaded], seed=0)
+    fit_composed_sampler(bench, states, fit_steps, seed=0)
+    bench = clone_policy(bench)
+    add_correction(bench, trans, seed=0, iterations=iterations)
+    fit_composed_sampler(bench, states, fit_steps, seed=0)
+    cli = load_parent(entry, reg).policy
+    for part in ("sampler", "correction"):
+        want, got = getattr(bench, part).state_dict(), getattr(cli, part).state_dict()
+        assert want.keys() == got.keys()
+        for k in want:
+            torch.testing.assert_close(got[k], want[k], rtol=0, atol=1e-6, msg=f"{part}.{k}")
+
+
 def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     root = tmp_path / "reg"
     monkeypatch.setenv("CSQL_REGISTRY", str(root))
@@ -331,6 +353,8 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     card = Registry(root).show("lu-dc")
     assert card["correction"]["iterations"] == 2 and card["networks"]["correction_hidden"] == [64, 64]
     assert card["correction"]["transitions"] > 0
+    assert card["fit"]["steps_before_correction"] == card["fit"]["steps"] == 5 and card["fit"]["lr"] == 3e-4
+    _assert_same_as_bench_compose_arm(Registry(root), ["point-reach-left", "point-reach-up"], "lu-dc", 5, 2)
     res = runner.invoke(_app(), ["eval", "lu-dc", "--task", "point-reach-left+point-reach-up", "--episodes", "1",
                                  "--greedy", "4", "--json"])
     assert res.exit_code == 0, res.output
