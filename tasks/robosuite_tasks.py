@@ -329,17 +329,23 @@ DESCRIPTIONS = {
 }
 
 STATE_SAMPLE = 25_000
-"""States and transitions a family entry stores: the whole replay of a default run with a 15 000-step pre-fill
-(reach 8000 + 15 000), so ``csql compose --correct`` fits the divergence correction on every transition the
-constituents saw (measured on seeds 0 and 6: corrected greedy success 0.56 / 0.30 on a 2000-row sample each, 0.90 /
-0.82 on the whole replays; docs/manipulation.md). The registry cuts a sample that would pass its size limit."""
+"""States and transitions a family entry stores, so that ``csql compose --correct`` fits the divergence correction on
+(nearly) every transition the constituents saw: with the 15 000-step explore pre-fill avoid-obstacle's whole replay
+(10 000 + 15 000) and a random 25 000 of reach-left's 31 000 (measured on seeds 0 and 6 at the earlier 8000-step
+budget: corrected greedy success 0.56 / 0.30 on a 2000-row sample each, 0.90 / 0.82 on the whole replays; the
+ten-seed benchmark at the current budgets used this cut; docs/manipulation.md). The registry cuts a sample that
+would pass its size limit."""
 DEFAULTS = dict(
     horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics, probe_states=workspace_probe_states,
     train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10,
                      "state_sample": STATE_SAMPLE},
 )
-DEFAULT_STEPS = {"reach": 8000, "avoid": 5000, "push": 15_000, "explore": 15_000}
-"""Suggested training steps: reach and avoid measured (docs/manipulation.md); push and explore not tuned."""
+DEFAULT_STEPS = {"reach": 8000, "avoid": 10_000, "push": 15_000, "explore": 15_000}
+TASK_STEPS = {"reach-left": 16_000}
+"""Suggested training steps (``TASK_STEPS`` overrides the kind's): reach-left 16 000 and avoid-obstacle 10 000, twice
+the earlier 8000 / 5000, at which their corrected greedy composition failed on seed 7 (0.06) and met the goal on
+ten seeds at these (README Results, ``compose_arm_x2_10``); reach-right / reach-forward keep 8000 (no column in their
+way; not retuned); push and explore not tuned."""
 
 
 def _factory(task: str) -> Callable[..., gym.Env]:
@@ -348,5 +354,5 @@ def _factory(task: str) -> Callable[..., gym.Env]:
 
 for _name, (_kind, _axis, _target) in FAMILY.items():
     register_task(TaskSpec(name=_name, factory=_factory(_name), description=DESCRIPTIONS[_name],
-                           reward_terms=TERMS[_kind], default_steps=DEFAULT_STEPS[_kind],
+                           reward_terms=TERMS[_kind], default_steps=TASK_STEPS.get(_name, DEFAULT_STEPS[_kind]),
                            relabel=stored_rewards(_name), **DEFAULTS))

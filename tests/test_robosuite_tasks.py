@@ -220,7 +220,7 @@ def test_recorder_hooks(envs):
 def test_task_specs_declare_defaults_and_metrics():
     for name in FAMILY:
         spec = get_task(name)
-        assert spec.horizon == rt.HORIZON and spec.default_steps <= 15_000 and spec.metrics is not None
+        assert spec.horizon == rt.HORIZON and spec.default_steps <= 16_000 and spec.metrics is not None
     m = rt.manipulation_metrics([{"collided": True, "clearance": -0.01, "distance_to_target": 0.1},
                                  {"collided": False, "clearance": 0.05, "distance_to_target": 0.3}])
     assert m == {"collision_rate": 0.5, "final_clearance": pytest.approx(0.02),
@@ -236,14 +236,18 @@ def test_task_specs_declare_defaults_and_metrics():
     assert "reached_rate" not in rt.manipulation_metrics([{"collided": False, "clearance": 0.1}])  # avoid only
 
 
-def test_reach_and_avoid_entries_store_their_whole_prefilled_replay_by_default():
-    """csql compose --correct fits C on the parents' stored transitions: with the explore pre-fill every one of them."""
+def test_reach_and_avoid_entries_store_most_of_their_prefilled_replay_by_default():
+    """csql compose --correct fits C on the parents' stored transitions: with the explore pre-fill, avoid-obstacle's
+    and reach-right's / reach-forward's whole replays, a random 25 000 of reach-left's 31 000 (what was measured)."""
     from composable_sql.algos import prepare
 
+    prefill = get_task("explore").default_steps
     for name in ("reach-left", "reach-right", "reach-forward", "avoid-obstacle", "reach-left+avoid-obstacle"):
         tcfg = prepare(name)[3]
-        assert tcfg.state_sample == rt.STATE_SAMPLE
-        assert tcfg.state_sample >= tcfg.steps + get_task("explore").default_steps
+        assert tcfg.state_sample == rt.STATE_SAMPLE == 25_000
+        assert tcfg.state_sample >= (tcfg.steps + prefill) * (0.8 if "reach-left" in name else 1.0), name
+    steps = [get_task(t).default_steps for t in ("reach-left", "avoid-obstacle", "reach-right")]
+    assert steps == [16_000, 10_000, 8000]
     assert prepare("reach-left", overrides=["state_sample=10"])[3].state_sample == 10  # --set still wins
 
 
