@@ -23,7 +23,8 @@ and succeeded in all trials. Goal: composition >= 90% success with <= 5% of epis
     python bench/compose_arm.py --seeds 2 --jobs 2 --greedy 64 --prefill explore --name compose_arm_prefill01
     python bench/compose_arm.py --merge compose_arm_prefill01,compose_arm_prefill23 --name compose_arm_prefill4
     python bench/compose_arm.py --seeds 2 --prefill explore --cache /tmp/arm_runs   # a rerun loads the trained runs
-(one process per core: a seed with the pre-fill takes ~20-30 minutes on this 2-core machine, all policies ~45)
+(one process per core: a seed with the pre-fill and only the corrected composition takes ~20-30 minutes on this
+2-core machine at the default budgets (reach-left 16 000, avoid-obstacle 10 000), with every policy longer)
 Writes bench/results/compose_arm.json, compose_arm.png and bench/results/compose_arm_*.rrd.
 """
 
@@ -348,6 +349,34 @@ def merge(names: list[str], name: str) -> None:
         names, runs, strict=True)}, "machine": [r["machine"] for r in runs], "config": config,
         "wall_s": sum(r["wall_s"] for r in runs), "summary": summarize(seeds), "seeds": seeds}
     print(f"wrote {write_json(name, payload)}")
+    plot_per_seed(seeds, RESULTS / f"{name}.png", name)
+    print(f"wrote {RESULTS / f'{name}.png'}")
+
+
+def plot_per_seed(seeds: list[dict], path: Path, title: str) -> None:
+    """A merged run's figure (its JSON keeps no paths): success and collision rate per seed, each evaluation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in seeds[0]["eval"] if all(k in s["eval"] for s in seeds)]
+    fig, axes = plt.subplots(1, len(keys), figsize=(max(4.5, 0.45 * len(seeds)) * len(keys), 3.6), squeeze=False)
+    xs = np.arange(len(seeds))
+    for ax, key in zip(axes[0], keys, strict=True):
+        ax.bar(xs - 0.2, [s["eval"][key]["success_rate"] for s in seeds], 0.4, label="success")
+        ax.bar(xs + 0.2, [s["eval"][key]["collision_rate"] for s in seeds], 0.4, label="collided")
+        ax.axhline(0.9, color="k", lw=0.8, ls="--", label="goal: success 0.9")
+        ax.axhline(0.05, color="r", lw=0.8, ls=":", label="goal: collided 0.05")
+        ax.set_xticks(xs, [str(s["seed"]) for s in seeds])
+        ax.set_xlabel("seed")
+        ax.set_ylim(0, 1.05)
+        ax.set_title(key, fontsize=9)
+    axes[0][0].legend(fontsize=7, loc="center left")
+    fig.suptitle(f"{title}: per-seed rates on reach-left+avoid-obstacle (50 episodes each)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> None:

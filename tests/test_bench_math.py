@@ -268,6 +268,7 @@ def test_compose_arm_merge_recomputes_the_summary_over_all_seeds_and_refuses_rep
     got = out["summary"]["composed [greedy]"]
     assert got["per_seed_success"] == [1.0, 1.0, 1.0, 0.6] and got["success_rate"] == pytest.approx(0.9)
     assert out["summary"]["goal_met"] == {"composed [greedy]": True} and out["wall_s"] == 2.0
+    assert (tmp_path / "m.png").stat().st_size > 0  # the per-seed figure (a merged JSON keeps no paths)
     with pytest.raises(SystemExit, match="seeds repeat"):
         ca.merge(["a", "a"], "m2")
     with pytest.raises(SystemExit, match="--merge: no bench/results/zz.json"):
@@ -292,6 +293,7 @@ def test_compose_arm_merge_recomputes_the_summary_over_all_seeds_and_refuses_rep
     out = json.loads((tmp_path / "m4.json").read_text())
     assert set(out["summary"]) == {"composed [greedy]", "goal_met"} and out["config"]["policies"] == "composed"
     assert out["summary"]["composed [greedy]"]["success_rate"] == pytest.approx(0.6)
+    assert (tmp_path / "m4.png").stat().st_size > 0  # plotted from the evaluations both have
     (tmp_path / "other.json").write_text(json.dumps(run([10], 0.4, {"episodes": 50, "avoid_set": [],
                                                                     "policies": "reach-left alone"})))
     with pytest.raises(SystemExit, match="no policy in common"):
