@@ -349,7 +349,7 @@ def merge(names: list[str], name: str) -> None:
         names, runs, strict=True)}, "machine": [r["machine"] for r in runs], "config": config,
         "wall_s": sum(r["wall_s"] for r in runs), "summary": summarize(seeds), "seeds": seeds}
     print(f"wrote {write_json(name, payload)}")
-    plot_per_seed(seeds, RESULTS / f"{name}.png", name)
+    plot_per_seed(seeds, RESULTS / f"{name}.png", f"{name} ({config.get('episodes', '?')} episodes per seed)")
     print(f"wrote {RESULTS / f'{name}.png'}")
 
 
@@ -373,7 +373,7 @@ def plot_per_seed(seeds: list[dict], path: Path, title: str) -> None:
         ax.set_ylim(0, 1.05)
         ax.set_title(key, fontsize=9)
     axes[0][0].legend(fontsize=7, loc="center left")
-    fig.suptitle(f"{title}: per-seed rates on reach-left+avoid-obstacle (50 episodes each)")
+    fig.suptitle(f"{title}: per-seed rates on reach-left+avoid-obstacle")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

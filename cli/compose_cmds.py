@@ -106,7 +106,9 @@ def _summary(card: dict, entry, eval_episodes: int = 1) -> None:
     fit = card.get("fit") or {}
     if fit:
         warm = f", warm start {fit['warm_start']}" if fit.get("warm_start") else ""
-        table.add_row("sampler fit", f"{fit['steps']} gradient steps on {fit['states']} states{warm}, "
+        n_pre = fit.get("steps_before_correction")
+        pre = f" (+ {n_pre} before the correction)" if n_pre else ""
+        table.add_row("sampler fit", f"{fit['steps']} gradient steps{pre} on {fit['states']} states{warm}, "
                                      f"{fit['wall_s']:.1f} s, 0 env steps")
     else:
         table.add_row("policy", "exact: softmax(Q_Sigma / alpha)")

@@ -349,7 +349,7 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
                                  "--correction-iterations", "2", "--fit-steps", "5", "--no-bounds",
                                  "--eval-episodes", "1"])
     assert res.exit_code == 0, res.output
-    assert "divergence correction" in res.output
+    assert "divergence correction" in res.output and "(+ 5 before" in res.output  # the table may wrap
     card = Registry(root).show("lu-dc")
     assert card["correction"]["iterations"] == 2 and card["networks"]["correction_hidden"] == [64, 64]
     assert card["correction"]["transitions"] > 0
