@@ -132,6 +132,7 @@ def train(
     recent = deque(result.episodes[-20:], maxlen=20)
     start = time.perf_counter() - wall_offset
     rate_t0, rate_clock = t, time.perf_counter()
+    n_updates = rate_u0 = 0  # gradient steps, for the progress bar's updates/s
     while t < cfg.steps:
         # 1. act: uniform random during warm-up, then the learner's policy
         if t < cfg.warmup_steps:
@@ -168,6 +169,7 @@ def train(
             for _ in range(cfg.updates_per_step):
                 n, path = int(getattr(learner, "n_step", 1)), bool(getattr(learner, "wants_path", False))
                 learner.update(replay.sample(batch_size, rng, device, n, gamma, path=path))
+                n_updates += 1
         # 4. evaluate on a separate env with its own seeds
         if (cfg.eval_every and t % cfg.eval_every == 0) or t == cfg.steps:
             e0 = time.perf_counter()
@@ -193,16 +195,19 @@ def train(
             _save_checkpoint(checkpoint, learner, replay, rng, loop, ep_actions, act_dim, meta)
         if progress is not None and (t % 50 == 0 or t == cfg.steps):
             now = time.perf_counter()
-            sps = (t - rate_t0) / max(now - rate_clock, 1e-9)
-            rate_t0, rate_clock = t, now
-            progress(t, _stats(recent, result.curve, sps))
+            dt = max(now - rate_clock, 1e-9)
+            sps, ups = (t - rate_t0) / dt, (n_updates - rate_u0) / dt
+            rate_t0, rate_u0, rate_clock = t, n_updates, now
+            progress(t, _stats(recent, result.curve, sps, ups))
     result.steps, result.wall_s = t, time.perf_counter() - start
     result.final = result.curve[-1] if result.curve else {}
     return result, replay
 
 
-def _stats(recent, curve, sps: float) -> dict:
-    out = {"steps_per_s": sps}
+def _stats(recent, curve, sps: float, ups: float) -> dict:
+    """The progress bar's fields: env steps/s and gradient updates/s since the last tick, the mean return and
+    success of the last 20 training episodes, the last evaluation's return."""
+    out = {"steps_per_s": sps, "updates_per_s": ups}
     if recent:
         out["return"] = float(np.mean([r["return"] for r in recent]))
         out["success"] = float(np.mean([r["success"] for r in recent]))
