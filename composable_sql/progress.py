@@ -35,12 +35,12 @@ def training_progress(total: int, description: str, console: Console | None = No
     """Yield a callback ``(step, stats)`` that advances a bar (terminal) or prints plain lines (anything else)."""
     console = console or Console(stderr=True)
     if not console.is_terminal:
-        every = max(1, total // LOG_TICKS)
-        shown = {"step": 0}
+        every, shown = max(1, total // LOG_TICKS), 0  # shown: the step of the last line printed
 
         def log(step: int, stats: dict) -> None:
-            if step >= shown["step"] + every or step >= total:
-                shown["step"] = step
+            nonlocal shown
+            if step >= shown + every or step >= total:
+                shown = step
                 console.print(f"{escape(description)}  {step}/{total}  {escape(stats_text(stats))}",
                               highlight=False, soft_wrap=True)
 
