@@ -33,6 +33,24 @@ def check_can_relabel(spec) -> None:
                         "known as a function of them; the arm family tasks can)")
 
 
+def check_same_dynamics(source_task, spec, ref: str) -> None:
+    """The source's transitions must come from the task's simulator setup (``TaskSpec.dynamics``): fitting spaces
+    alone do not make another env's transitions this task's."""
+    from composable_sql.tasks import get_task
+
+    if not isinstance(source_task, str) or not source_task:
+        raise CsqlError(f"--prefill {ref}: its card names no task, so its transitions cannot be checked")
+    if source_task == spec.name:
+        return
+    try:
+        source_dynamics = get_task(source_task).dynamics
+    except CsqlError:
+        raise CsqlError(f"--prefill {ref}: its task {source_task!r} is not known here") from None
+    if not spec.dynamics or source_dynamics != spec.dynamics:
+        raise CsqlError(f"--prefill {ref}: its task {source_task!r} does not share {spec.name!r}'s dynamics "
+                        "(only the arm family tasks and their a+b combinations pre-fill each other)")
+
+
 def relabelled(transitions: dict[str, np.ndarray], spec) -> dict[str, np.ndarray]:
     """(obs, act, next_obs, terminated) plus ``rew`` = the task's reward of each transition, float32 rows."""
     check_can_relabel(spec)
@@ -50,13 +68,15 @@ def load_prefill(ref: str, registry, spec, env, replay_size: int) -> tuple[dict,
     """The relabelled transitions of ``ref`` (registry ``name[@v]``, policy folder or ``.pt``) for ``spec``'s
     replay, and the card's ``prefill`` record (ref, task, number, sha256 of the stored file).
 
-    Refused: a source storing no transitions, other spaces than the task's, a task that cannot relabel, and more
-    rows than the replay holds. (With n-step targets each pre-filled row is a 1-step window: ``add_rows``.)"""
+    Refused: a source storing no transitions, other spaces than the task's, another simulator setup (a source task
+    with other ``TaskSpec.dynamics``), a task that cannot relabel, and more rows than the replay holds. (With
+    n-step targets each pre-filled row is a 1-step window: ``add_rows``.)"""
     from composable_sql.composition_entry import load_parent
 
     check_can_relabel(spec)  # before loading anything
     source = load_parent(ref, registry)
     check_spaces(source.card, env, what=f"--prefill {ref}")
+    check_same_dynamics(source.card.get("task"), spec, ref)
     if source.transitions is None:
         raise CsqlError(f"--prefill {ref}: it stores no transitions (train it with --set state_sample=N > 0)")
     rows = relabelled(source.transitions, spec)

@@ -142,6 +142,7 @@ def combined_spec(name: str, lookup) -> TaskSpec:
         metrics=metrics if metric_fns else None,
         probe_states=first.probe_states,
         relabel=_mean_relabel([s.relabel for s in specs]),
+        dynamics=first.dynamics if all(s.dynamics == first.dynamics for s in specs) else "",
     )
 
 

@@ -45,6 +45,10 @@ class TaskSpec:
     """(obs [N, S], act [N, A], next_obs [N, S]) numpy arrays -> [N] float32: this task's reward of stored
     transitions, so another entry's data can pre-fill a replay (``csql train --prefill``); exact where the reward
     is a function of the transition. None: the task cannot relabel."""
+    dynamics: str = ""
+    """The simulator setup the task's transitions come from (scene, robot, controller): tasks with the same non-empty
+    value differ in their reward only, so one's stored transitions can pre-fill the other's replay (``--prefill``).
+    '': not shared with any other task."""
 
 
 _TASKS: dict[str, TaskSpec] = {}

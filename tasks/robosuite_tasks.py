@@ -337,6 +337,7 @@ ten-seed benchmark at the current budgets used this cut; docs/manipulation.md). 
 would pass its size limit."""
 DEFAULTS = dict(
     horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics, probe_states=workspace_probe_states,
+    dynamics="robosuite Panda OSC_POSITION, table, cube, visual column",  # one scene for the whole family
     train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10,
                      "state_sample": STATE_SAMPLE},
 )

@@ -119,3 +119,36 @@ def test_prefill_from_other_spaces_or_a_task_that_cannot_relabel_is_refused(expl
     res = runner.invoke(_app(), ["train", "--task", "avoid-obstacle", "--steps", "60", "--registry",
                                  str(explore_registry), "--quiet", "--prefill", str(tmp_path / "mg")])
     assert res.exit_code == 1 and "does not fit this task" in res.output, res.output
+
+
+@pytest.mark.parametrize(("task", "message"), [
+    ("multigoal", "does not share 'avoid-obstacle''s dynamics"),
+    ("no-such-task", "its task 'no-such-task' is not known here"),
+])
+def test_prefill_from_another_simulator_setup_is_refused(explore_registry, tmp_path, task, message):
+    """Fitting spaces are not enough: a source whose card names a task of other dynamics (or an unknown task) is
+    refused in one line, and nothing is trained or stored."""
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(explore_registry / "explore" / "1", src)
+    card = json.loads((src / "card.json").read_text())
+    (src / "card.json").write_text(json.dumps({**card, "task": task}))
+    before = sorted(p.name for p in explore_registry.iterdir())
+    res = runner.invoke(_app(), ["train", "--task", "avoid-obstacle", "--steps", "60", "--registry",
+                                 str(explore_registry), "--quiet", "--prefill", str(src), "--name", "dyn-check"])
+    assert res.exit_code == 1 and message in res.output and "Traceback" not in res.output, res.output
+    assert res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1
+    assert sorted(p.name for p in explore_registry.iterdir()) == before
+
+
+def test_prefill_between_arm_family_tasks_and_their_combinations_shares_dynamics():
+    from composable_sql.prefill import check_same_dynamics
+
+    for source in ("explore", "reach-left", "push-forward", "reach-left+avoid-obstacle"):
+        check_same_dynamics(source, get_task("avoid-obstacle"), "x")
+        check_same_dynamics(source, get_task("reach-right+avoid-obstacle"), "x")
+    with pytest.raises(CsqlError, match="dynamics"):
+        check_same_dynamics("reach-left+multigoal", get_task("avoid-obstacle"), "x")
+    with pytest.raises(CsqlError, match="names no task"):
+        check_same_dynamics(None, get_task("avoid-obstacle"), "x")
