@@ -179,6 +179,8 @@ for _variant, _goal in POINT_GOALS.items():
         name=f"mw-{_variant}", factory=partial(MetaWorldVariantEnv, _variant),
         description=f"Meta-World reach with one fixed goal at {tuple(float(x) for x in _goal)}, 39-d obs",
         default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics,
-        # mw/reach-v3's 5-step targets falling to 1, without its reward centering (these results predate it)
-        **{**_MW, "learner_overrides": {k: v for k, v in MW_LEARNER_OVERRIDES.items() if k != "reward_center"}},
+        # mw/reach-v3's 5-step targets falling to 1, without its reward centering and discount 0.95 (these results
+        # predate them: gamma 0.99)
+        **{**_MW, "learner_overrides": {k: v for k, v in MW_LEARNER_OVERRIDES.items()
+                                        if k not in ("reward_center", "gamma")}},
     ))

@@ -119,7 +119,10 @@ def test_metaworld_tasks_default_to_5_step_targets_and_other_learners_ignore_it(
     from composable_sql.algos import prepare
 
     cfg = prepare("mw/reach-v3", "sql", steps=10)[2]
-    assert (cfg.n_step, cfg.n_step_decay_steps) == (5, 30_000)
+    assert (cfg.n_step, cfg.n_step_decay_steps, cfg.gamma) == (5, 30_000, 0.95)
+    point = prepare("mw-reach-point-left", "sql", steps=10)[2]  # the single-goal variants keep their measured settings
+    assert (point.n_step, point.gamma, point.reward_center) == (5, 0.99, 0.0)
+    assert prepare("mw-explore", "sql", steps=10)[2].gamma == 0.99
     assert not hasattr(prepare("mw/reach-v3", "ddpg", steps=10)[2], "n_step")  # DDPG has 1-step targets only
     assert prepare("multigoal", "sql", steps=10)[2].n_step == 1
 
