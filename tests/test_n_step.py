@@ -123,7 +123,9 @@ def test_metaworld_tasks_default_to_5_step_targets_and_other_learners_ignore_it(
     point = prepare("mw-reach-point-left", "sql", steps=10)[2]  # the single-goal variants keep their measured settings
     assert (point.n_step, point.gamma, point.reward_center) == (5, 0.99, 0.0)
     assert prepare("mw-explore", "sql", steps=10)[2].gamma == 0.99
-    assert not hasattr(prepare("mw/reach-v3", "ddpg", steps=10)[2], "n_step")  # DDPG has 1-step targets only
+    ddpg = prepare("mw/reach-v3", "ddpg", steps=10)[2]
+    assert not hasattr(ddpg, "n_step")  # DDPG has 1-step targets only
+    assert ddpg.gamma == 0.95  # a task default reaches every learner with the field (measured for SQL only)
     assert prepare("multigoal", "sql", steps=10)[2].n_step == 1
 
 
