@@ -33,8 +33,10 @@ def compose(
     batch: Annotated[int, typer.Option(help="States per sampler-fit step.")] = 128,
     seed: Annotated[int, typer.Option(help="Seed of the sampler fit, bounds and evaluation.")] = 0,
     bounds: Annotated[bool, typer.Option(help="Compute the bound report for the card.")] = True,
-    correct: Annotated[bool, typer.Option(
-        help="Fit the divergence correction C (energy Q_Sigma - C) on the parents' stored transitions.")] = False,
+    correct: Annotated[bool | None, typer.Option(
+        "--correct/--no-correct",
+        help="Fit the divergence correction C (energy Q_Sigma - C) on the parents' stored transitions (default: "
+             "whenever every parent stores them).")] = None,
     correction_iterations: Annotated[int, typer.Option(help="Fitted iterations of the correction C.")] = 40,
     bound_iterations: Annotated[int, typer.Option(help="Fitted iterations of the bound network.")] = 30,
     eval_episodes: Annotated[int, typer.Option(help="Episodes on the combined task (0: no evaluation).")] = 20,
@@ -71,7 +73,8 @@ def compose(
     for ref, p in zip(parents, loaded, strict=True):
         key = ((p.card.get("files") or {}).get("weights.safetensors") or ref, p.card.get("task"))
         if key in seen:
-            raise CsqlError(f"{seen[key]} and {ref} are the same policy; to weight an entry, use --weights")
+            hint = "give it once" if weights is not None else "give it once; to weight an entry, use --weights"
+            raise CsqlError(f"{seen[key]} and {ref} are the same policy, given twice; {hint}")
         seen[key] = ref
     warm = None
     if warm_start is not None:
@@ -115,7 +118,9 @@ def _summary(card: dict, entry, eval_episodes: int = 1) -> None:
     corr = card.get("correction")
     if corr:
         table.add_row("divergence correction", f"C fitted on {corr['transitions']} transitions, mean target "
-                                               f"{_fmt(corr['final_target_mean'])} (reward units), 0 env steps")
+                                               f"{_fmt(corr['final_target_mean'])} (reward units), 0 env steps "
+                                               "(--no-correct: none)")
+
     for note in card.get("notes") or []:
         table.add_row("note", escape(note))
     b = card.get("bounds") or {}
@@ -142,12 +147,17 @@ def _summary(card: dict, entry, eval_episodes: int = 1) -> None:
     else:
         table.add_row("eval", "no combined task is known for these parents")
     out_console.print(table)
+    greedy = (card.get("acting") or {}).get("greedy", 0)
+    if card.get("action") == "continuous":
+        out_console.print(f"acting greedily: best of {greedy} per sampler by energy (the card's acting mode, used by "
+                          "csql eval and csql rollout; --greedy 0 samples)" if greedy else
+                          "acting: sampled from the composed sampler", markup=False, highlight=False, soft_wrap=True)
     out_console.print(f"saved [bold]{escape(entry.ref)}[/bold] ({escape(str(entry.path))})", highlight=False)
     if m:
         out_console.print(f"evaluate: csql eval {entry.ref} --task {m['task']}", markup=False, highlight=False)
         if card.get("action") == "continuous":
-            out_console.print(f"greedy (best of 64 per sampler by energy): csql eval {entry.ref} --task {m['task']} "
-                              "--greedy 64", markup=False, highlight=False)
+            out_console.print(f"watch:    csql rollout {entry.ref} --task {m['task']}", markup=False,
+                              highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -132,7 +132,9 @@ def train(
              "to recordings/<name>-seed<S>-step<t>.rrd (0: never).")] = 0,
     prefill: Annotated[str | None, typer.Option(
         help="Pre-fill the replay with this entry's stored transitions (name[@v], folder or .pt), relabelled "
-             "with the task's reward (arm family tasks; e.g. --prefill explore for avoid-obstacle).")] = None,
+             "with the task's reward (default on the arm family tasks: the packaged arm exploration data).")] = None,
+    no_prefill: Annotated[bool, typer.Option(
+        "--no-prefill", help="Start with an empty replay (no packaged pre-fill on the arm family tasks).")] = False,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
     from composable_sql.algos import prepare, train_on_task
@@ -192,6 +194,8 @@ def train(
     _, algo_obj, cfg, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
     env = make_env(task)  # for the card; made now, so that tasks that cannot be combined fail before any warning
     rows = record = None
+    if prefill is not None and no_prefill:
+        raise CsqlError("give --prefill REF or --no-prefill, not both")
     if prefill is not None:
         from composable_sql.prefill import check_prefill_run, load_prefill
 
@@ -201,6 +205,17 @@ def train(
         out_console.print(f"pre-filled the replay with {record['transitions']} transitions of {record['ref']} "
                           f"(task {record['task']}), relabelled with {task}'s reward", markup=False,
                           highlight=False, soft_wrap=True)
+    elif not no_prefill and algo_obj.action == "continuous" and spec.default_prefill:
+        from composable_sql.prefill import packaged_prefill
+
+        rows, record = packaged_prefill(spec, env, cfg.replay_size)
+        if resume is not None:  # the checkpoint's replay holds them; its metadata must name the same source
+            rows = None
+        else:
+            out_console.print(f"pre-filled the replay with {record['transitions']} transitions of the packaged "
+                          f"{spec.default_prefill} data ({record['task']}, {record['env_steps']} env steps, seed "
+                              f"{record['seed']}), relabelled with {task}'s reward (--no-prefill: none)",
+                              markup=False, highlight=False, soft_wrap=True)
     if algo_obj.replay and tcfg.steps <= tcfg.learning_starts:
         err_console.print(
             f"[yellow]warning:[/yellow] --steps {tcfg.steps} <= learning_starts {tcfg.learning_starts}: no gradient "
@@ -210,11 +225,12 @@ def train(
     n_steps = tcfg.steps
     on_eval = _recorder(record_every, task, spec, entry_name or (out.name if out else task), tcfg)
     if quiet:
-        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume, on_eval=on_eval, prefill=rows)
+        result = train_on_task(*run_args, checkpoint=checkpoint, resume=resume, on_eval=on_eval, prefill=rows,
+                               prefill_record=record)
     else:
         with training_progress(n_steps, f"{algo} {task}") as bar:
             result = train_on_task(*run_args, progress=bar, checkpoint=checkpoint, resume=resume, on_eval=on_eval,
-                                   prefill=rows)
+                                   prefill=rows, prefill_record=record)
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = trained_card(spec, env, result, algo, command)
     if record is not None:
@@ -318,6 +334,20 @@ def _check_greedy_flag(greedy: int, deterministic: bool) -> None:
         raise CsqlError("choose one of --greedy and --deterministic")
 
 
+def acting_greedy(greedy: int | None, card: dict, deterministic: bool = False, quiet: bool = False) -> int:
+    """--greedy N as given, else the card's acting mode (``acting.greedy``: a composed continuous entry's 64), said
+    in one line unless ``quiet``; --deterministic means sampled with xi = 0, never the card's greedy."""
+    if greedy is not None or deterministic:
+        return greedy or 0
+    card_greedy = (card.get("acting") or {}).get("greedy", 0)
+    if not isinstance(card_greedy, int) or isinstance(card_greedy, bool) or not 0 <= card_greedy <= MAX_GREEDY:
+        raise CsqlError(f"the card's acting.greedy is {card_greedy!r}, not a number of candidates in 0..{MAX_GREEDY}")
+    if card_greedy and not quiet:
+        out_console.print(f"acting greedily: best of {card_greedy} per sampler by energy (the card's acting mode; "
+                          "--greedy 0 samples)", markup=False, highlight=False, soft_wrap=True)
+    return card_greedy
+
+
 def _check_greedy(policy, greedy: int) -> None:
     """--greedy N needs a continuous energy policy (one with a Q over actions and a sampler)."""
     from composable_sql.policy import EnergyPolicy
@@ -336,8 +366,9 @@ def eval_cmd(
     episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 100,
     seed: Annotated[int, typer.Option(help="Evaluation seed.")] = 0,
     deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
-    greedy: Annotated[int, typer.Option(
-        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample.")] = 0,
+    greedy: Annotated[int | None, typer.Option(
+        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample "
+             "(default: the card's acting mode: composed continuous entries 64, others 0).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     registry: RegistryLookupOpt = None,
@@ -352,7 +383,7 @@ def eval_cmd(
     if episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
     check_seed(seed)
-    _check_greedy_flag(greedy, deterministic)
+    _check_greedy_flag(greedy or 0, deterministic)
     if task is not None:
         get_task(task)  # an unknown task fails before the policy is read
     policy, card = _load(path, device, registry)
@@ -360,9 +391,10 @@ def eval_cmd(
     spec = get_task(task)
     env = make_env(task)
     check_spaces(card, env)
+    greedy = acting_greedy(greedy, card, deterministic, quiet=as_json)
     _check_greedy(policy, greedy)
     metrics = summarize(rollout(policy, env, episodes, seed, deterministic, greedy=greedy), spec.metrics)
-    metrics = {"task": task, "policy": str(path), **metrics}
+    metrics = {"task": task, "policy": str(path), "greedy": greedy, **metrics}
     if as_json:
         from composable_sql.policy_io import strict_json
 
@@ -382,8 +414,9 @@ def plot(
     seed: Annotated[int, typer.Option(help="Seed of the plotted rollouts.")] = 0,
     episodes: Annotated[int | None, typer.Option(
         help="Trajectories to draw (default: 100 on multigoal and mazes, 10 on other tasks).")] = None,
-    greedy: Annotated[int, typer.Option(
-        help="Continuous tasks: act best-of-N by Q (N particles per sampler); 0: sample.")] = 0,
+    greedy: Annotated[int | None, typer.Option(
+        help="Continuous tasks: act best-of-N by Q (N particles per sampler); 0: sample (default: the card's "
+             "acting mode).")] = None,
     registry: RegistryLookupOpt = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing -o file.")] = False,
 ):
@@ -400,11 +433,14 @@ def plot(
     if episodes is not None and episodes <= 0:
         raise CsqlError(f"--episodes must be positive (got {episodes})")
     check_seed(seed)
-    _check_greedy_flag(greedy, False)
+    _check_greedy_flag(greedy or 0, False)
     check_new_file(output, "-o", overwrite)
     policy, card = _load(path, registry=registry)
     task = task or _card_task(card, path)
     spec = get_task(task)
+    if greedy is None and not (task == "multigoal" or spec.action == "discrete"):
+        greedy = acting_greedy(None, card)
+    greedy = greedy or 0
     if greedy and (task == "multigoal" or spec.action == "discrete"):
         raise CsqlError("--greedy is for the continuous-task plot (not multigoal or mazes)")
     env = make_env(task)

@@ -193,7 +193,7 @@ def prepare(
 
 
 def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint=None, resume=None,
-                  on_eval=None, prefill=None, **kwargs) -> TrainOutput:
+                  on_eval=None, prefill=None, prefill_record: dict | None = None, **kwargs) -> TrainOutput:
     """Train ``algo`` on the named task with its defaults; the library's main job.
 
     Takes ``prepare``'s arguments (steps, seed, alpha, overrides, train_overrides, device),
@@ -205,6 +205,8 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
 
     spec, algo_obj, cfg, tcfg, device = prepare(task, algo, *args, **kwargs)
     meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg), "loop": loop_meta(tcfg)}
+    if prefill_record is not None:
+        meta["prefill"] = {k: prefill_record.get(k) for k in ("ref", "transitions", "transitions_sha256")}
     extra = {}
     if on_eval is not None:
         if algo_obj.action != "continuous":

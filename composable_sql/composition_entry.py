@@ -131,6 +131,10 @@ def start_states(task: str, n: int = 32, seed: int = 0) -> np.ndarray:
     return np.stack([np.asarray(env.reset(seed=seed + i)[0], np.float32).reshape(-1) for i in range(n)])
 
 
+COMPOSED_GREEDY = 64
+"""A continuous composition acts best of 64 candidates per sampler by its energy (``EnergyPolicy.act(greedy=64)``):
+the acting mode its card records and ``csql eval`` / ``csql rollout`` use unless ``--greedy`` is given."""
+
 CORRECTED_FIT_LR = 3e-4
 """Sampler-fit learning rate with ``--correct``: the one bench/compose_arm's corrected compositions were measured
 with (``fit_composed_sampler``'s default), so ``csql compose --correct`` builds the policy the benchmark scored."""
@@ -149,8 +153,9 @@ def compose_entry(
     eval_episodes: int = 20,
     command: str = "",
     bound_iterations: int = 30,
-    correct: bool = False,
+    correct: bool | None = None,
     correction_iterations: int = 40,
+    greedy: int | None = None,
 ) -> ComposeResult:
     """Check, compose, fit (continuous), bound and evaluate; returns the policy and its card.
 
@@ -160,8 +165,11 @@ def compose_entry(
     task, when it resolves).
     lr: the sampler fit's learning rate (None: 1e-3, or ``CORRECTED_FIT_LR`` with ``correct``).
     correct: fit the divergence correction C on the parents' stored transitions (``compose.add_correction``; the
-    energy becomes Q_Sigma - C; its diagnostics go to ``correction``), on the schedule ``bench/compose_arm``
-    measured: ``fit_steps`` sampler steps on Q_Sigma, then C, then ``fit_steps`` more on Q_Sigma - C.
+    energy becomes Q_Sigma - C; its diagnostics go to ``correction``): ``fit_steps`` sampler steps on Q_Sigma, then
+    C, then ``fit_steps`` more on Q_Sigma - C. None: whenever the composition is continuous and every parent stores
+    transitions (else a note on the card says why not); True: required (an error if a parent stores none).
+    greedy: the acting mode recorded on the card (``acting``) and used by the evaluation: best of N candidates by
+    energy (``EnergyPolicy.act(greedy=N)``); None: ``COMPOSED_GREEDY`` for continuous compositions; 0: sampled.
     """
     cards = [p.card for p in parents]
     check_compatible(cards, [p.ref for p in parents])
@@ -174,6 +182,14 @@ def compose_entry(
     states = _union([p.states for p in parents])
     fit_info: dict = {}
     correction, notes = None, []
+    if correct is None:
+        correct = not discrete and all(p.transitions is not None for p in parents)
+        missing = [p.ref for p in parents if p.transitions is None]
+        if not discrete and missing:
+            notes.append(f"no divergence correction: {', '.join(missing)} stores no transition sample")
+    greedy = (0 if discrete else COMPOSED_GREEDY) if greedy is None else int(greedy)
+    if discrete and greedy:
+        raise CsqlError("greedy acting (best of N by energy) is for continuous compositions")
     if discrete:
         if correct:
             raise CsqlError("--correct is for continuous compositions (a discrete composition's Q is a table; "
@@ -184,9 +200,9 @@ def compose_entry(
         if fit_steps > 0 and states is None:
             raise CsqlError("the parents store no replay states, so the composed sampler cannot be fitted "
                             "(retrain them with a state sample, or pass --fit-steps 0)")
-        notes = [f"{p.ref}'s divergence correction C is not carried over: this composition adds its Q_i only "
-                 "(--correct fits a C for this composition)"
-                 for p in parents if getattr(p.policy, "correction", None) is not None]
+        notes += [f"{p.ref}'s divergence correction C is not carried over: this composition adds its Q_i only "
+                  "(the correction is fitted anew for this composition)"
+                  for p in parents if getattr(p.policy, "correction", None) is not None]
         policy = compose(policies, w, warm_start=warm_start, seed=seed)
         lr = (CORRECTED_FIT_LR if correct else 1e-3) if lr is None else lr
         fit_states = states if states is not None else np.zeros((0, 1))
@@ -206,7 +222,8 @@ def compose_entry(
     if not discrete and all(p.transitions is not None for p in parents):
         transitions = _union_transitions(parents)
         fit_info["transitions"] = int(len(transitions["obs"]))
-    metrics = evaluate_on(policy, task, eval_episodes, seed, task_weights) if task and eval_episodes > 0 else {}
+    metrics = evaluate_on(policy, task, eval_episodes, seed, task_weights, greedy) if (
+        task and eval_episodes > 0) else {}
     card = {
         "kind": "composed",
         "action": cards[0]["action"],
@@ -231,6 +248,7 @@ def compose_entry(
         "correction": correction,
         "notes": notes,
         "metrics": metrics,
+        "acting": {"greedy": greedy},
         "curve": [],
         "train_steps": 0,
     }
@@ -348,19 +366,20 @@ def _exact_model(task: str | None, alpha: float):
     return P, int(obs)
 
 
-def evaluate_on(policy, task: str, episodes: int, seed: int, weights=None) -> dict:
-    """Roll ``policy`` out on ``task`` (its metrics, plus the task name).
+def evaluate_on(policy, task: str, episodes: int, seed: int, weights=None, greedy: int = 0) -> dict:
+    """Roll ``policy`` out on ``task`` (its metrics, plus the task name and the acting mode).
 
     weights: the composition's weights, so a combined task ``a+b`` is evaluated on the reward
-    that was composed, sum_i w_i r_i (the task's own default is the mean).
+    that was composed, sum_i w_i r_i (the task's own default is the mean); greedy: best of N by energy (0: sampled).
     """
     from composable_sql.evaluation import rollout, summarize
     from composable_sql.tasks import get_task, make_env
 
     spec = get_task(task)
     env = make_env(task, weights=list(weights)) if weights is not None and "+" in task else make_env(task)
-    m = summarize(rollout(policy, env, episodes, seed), spec.metrics)
-    return {"task": task, "reward_weights": None if weights is None else list(map(float, weights)), **m}
+    m = summarize(rollout(policy, env, episodes, seed, greedy=greedy), spec.metrics)
+    return {"task": task, "reward_weights": None if weights is None else list(map(float, weights)),
+            "greedy": greedy, **m}
 
 
 def _stats(x: np.ndarray) -> dict:

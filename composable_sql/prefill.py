@@ -87,3 +87,28 @@ def load_prefill(ref: str, registry, spec, env, replay_size: int) -> tuple[dict,
               "env_steps": source.card.get("train_steps"),
               "transitions_sha256": (source.card.get("files") or {}).get(TRANSITIONS_FILE)}
     return rows, record
+
+
+def packaged_prefill(spec, env, replay_size: int) -> tuple[dict, dict] | None:
+    """The task's default pre-fill (``TaskSpec.default_prefill``, a packaged exploration dataset) relabelled with its
+    reward, and the card's ``prefill`` record; None when the task has none.
+
+    The record's ``ref`` is ``packaged:<name>``; ``env_steps``, ``seed`` and ``command`` say how the data were made
+    (``composable_sql.tasks.exploration_data``)."""
+    name = getattr(spec, "default_prefill", None)
+    if not name:
+        return None
+    from composable_sql.tasks.exploration_data import PACKAGED_PREFIX, load_exploration_data
+
+    data, made = load_exploration_data(name)
+    n_obs = int(np.prod(env.observation_space.shape))
+    n_act = int(np.prod(env.action_space.shape))
+    if data["obs"].shape[1:] != (n_obs,) or data["act"].reshape(len(data["act"]), -1).shape[1] != n_act:
+        raise CsqlError(f"the packaged exploration data {name!r} does not fit task {spec.name!r}'s spaces")
+    rows = relabelled(data, spec)
+    if len(rows["obs"]) > replay_size:
+        raise CsqlError(f"the packaged exploration data {name!r} ({len(rows['obs'])} transitions) does not fit the "
+                        f"replay (replay_size {replay_size}); pass --no-prefill or a larger replay_size")
+    record = {"ref": f"{PACKAGED_PREFIX}{name}", "task": made.get("task"), "transitions": len(rows["obs"]),
+              "env_steps": made.get("env_steps"), "seed": made.get("seed"), "transitions_sha256": made.get("sha256")}
+    return rows, record

@@ -49,6 +49,9 @@ class TaskSpec:
     """The simulator setup the task's transitions come from (scene, robot, controller): tasks with the same non-empty
     value differ in their reward only, so one's stored transitions can pre-fill the other's replay (``--prefill``).
     '': not shared with any other task."""
+    default_prefill: str | None = None
+    """A packaged exploration dataset (``composable_sql.tasks.exploration_data``) whose transitions, relabelled with
+    this task's reward, pre-fill the replay of ``csql train`` by default (``--no-prefill``: none). None: no pre-fill."""
 
 
 _TASKS: dict[str, TaskSpec] = {}

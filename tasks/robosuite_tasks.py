@@ -22,6 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from composable_sql.errors import CsqlError
+from composable_sql.tasks.exploration_data import ARM_EXPLORE
 from composable_sql.tasks.registry import TaskSpec, register_task
 
 # -- scene geometry (world frame, metres) ----------------------------------------------------
@@ -356,4 +357,5 @@ def _factory(task: str) -> Callable[..., gym.Env]:
 for _name, (_kind, _axis, _target) in FAMILY.items():
     register_task(TaskSpec(name=_name, factory=_factory(_name), description=DESCRIPTIONS[_name],
                            reward_terms=TERMS[_kind], default_steps=TASK_STEPS.get(_name, DEFAULT_STEPS[_kind]),
-                           relabel=stored_rewards(_name), **DEFAULTS))
+                           relabel=stored_rewards(_name), default_prefill=None if _kind == "explore" else ARM_EXPLORE,
+                           **DEFAULTS))
