@@ -173,6 +173,8 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/csql_compose_arm", help="registries and Ray's experiment folder")
     ap.add_argument("--address", default=None, help="an existing Ray cluster (default: an embedded local Ray)")
     ap.add_argument("--name", default="compose_arm")
+    ap.add_argument("--report", action="store_true",
+                    help="write the JSON and figure from the seeds the experiment has finished so far; run nothing")
     args = ap.parse_args()
     if args.seeds <= 0 or args.jobs <= 0:
         raise SystemExit("--seeds and --jobs must be positive")
@@ -180,14 +182,23 @@ def main() -> None:
     from ray import tune
 
     work = Path(args.work).resolve()
+    experiment = work / args.name
+    t0 = time.perf_counter()
+    if args.report:
+        if not tune.Tuner.can_restore(str(experiment)):
+            raise SystemExit(f"--report: no experiment at {experiment}")
+        trials = tune.ExperimentAnalysis(str(experiment)).trials
+        seeds = sorted((json.loads(t.last_result["result"]) for t in trials if "result" in (t.last_result or {})),
+                       key=lambda s: s["seed"])
+        if not seeds:
+            raise SystemExit(f"--report: no seed of {experiment} has finished")
+        return write_report(seeds, args, None, planned=len(trials))
     work.mkdir(parents=True, exist_ok=True)
     if args.address:
         ray.init(address=args.address)
     else:
         ray.init(num_cpus=args.jobs, include_dashboard=False, object_store_memory=200 * 2**20,
                  _temp_dir=str(work / "ray"), log_to_driver=False)
-    t0 = time.perf_counter()
-    experiment = work / args.name
     trainable = tune.with_resources(run_seed, {"cpu": 1})
     if tune.Tuner.can_restore(str(experiment)):
         tuner = tune.Tuner.restore(str(experiment), trainable, resume_errored=True)
@@ -201,10 +212,18 @@ def main() -> None:
     if errors:
         raise SystemExit(f"{len(errors)} seed(s) failed (run the same command again to retry them): {errors[0]}")
     seeds = sorted((json.loads(r.metrics["result"]) for r in results), key=lambda s: s["seed"])
+    write_report(seeds, args, t0, planned=len(seeds))
+
+
+def write_report(seeds: list[dict], args, t0: float | None, planned: int) -> None:
+    """bench/results/<name>.json (every per-seed number, the summary, command, machine) and its figure; ``t0``: when
+    the run started (None for ``--report``, which runs nothing)."""
     summary = summarize(seeds)
     payload = {"benchmark": "compose_arm", "command": command(), "machine": machine(), "config": vars(args),
+               "seeds_finished": len(seeds), "seeds_planned": planned,
                "commands": {k: "csql " + " ".join(v) for k, v in commands(seeds[0]["seed"], "REG").items()},
-               "wall_s": round(time.perf_counter() - t0, 1), "summary": summary, "seeds": seeds}
+               "wall_s": None if t0 is None else round(time.perf_counter() - t0, 1), "summary": summary,
+               "seeds": seeds}
     print(f"wrote {write_json(args.name, payload)}")
     plot(seeds, summary, RESULTS / f"{args.name}.png",
          f"{args.name}: the used-by commands at their defaults, seeds {seeds[0]['seed']}-{seeds[-1]['seed']}, "

@@ -15,10 +15,7 @@ particles, the energy policy's deterministic action, as SAC's mean action is SAC
     python bench/manipulation.py --seeds 3 --jobs 2
     python bench/manipulation.py --tasks mw/reach-v3 --budgets 10000,20000,30000
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-h256,sb3_sac --name manipulation_mw_h256
-    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-twin,sql-twin-sp,sb3_sac \\
-        --name manipulation_mw_twin
-    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sql-sp,sql-twin-sp,sb3_sac --both-modes \\
-        --name manipulation_mw_modes
+    python bench/manipulation.py --tasks mw/reach-v3 --learners sql,sb3_sac --both-modes --name manipulation_mw_modes
     python bench/manipulation.py --tasks mw/reach-v3 --variant 'sql-a03:alpha=0.3' \\
         --variant 'sql-a03-utd2:alpha=0.3;updates_per_step=2' --learners sql-a03,sql-a03-utd2,sb3_sac
     python bench/manipulation.py --tasks mw/reach-v3 --learners sql --seeds 3 --seed-start 6 --greedy 64 \\
@@ -46,12 +43,10 @@ DEFAULT_TASKS = ("reach-left", "avoid-obstacle", "reach-left+avoid-obstacle", "m
 SQL_VARIANTS = {
     "sql": [],
     "sql-h256": ["hidden=256,256", "batch_size=256"],
-    "sql-sp": ["value_proposal=sampler"],
-    "sql-twin": ["twin_q=true"],
-    "sql-twin-sp": ["twin_q=true", "value_proposal=sampler"],
 }
-"""Our learners: ``csql train``'s defaults, or with these ``--set`` overrides (sql-h256: SAC's 2x256, batch 256;
-sql-sp: the sampler-fitted proposal for the TD target's soft value; sql-twin: clipped double Q; sql-twin-sp: both)."""
+"""Our learners: ``csql train``'s defaults, or with these ``--set`` overrides (sql-h256: SAC's 2x256, batch 256).
+The sql-sp / sql-twin / sql-twin-sp variants of earlier runs used options removed since (issue 36); their stored
+results still merge and plot by name."""
 LEARNERS = (*SQL_VARIANTS, "sb3_sac")
 EVAL_SEED = 7919  # the training loop's evaluation seed offset (seed + 7919), used for SB3 too
 

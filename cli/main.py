@@ -519,6 +519,7 @@ app.add_typer(registry_app, name="registry")
 __import__("composable_sql.cli.compose_cmds", fromlist=["register"]).register(app)  # csql compose
 __import__("composable_sql.cli.rollout_cmds", fromlist=["register"]).register(app)  # csql rollout
 __import__("composable_sql.cli.finetune_cmds", fromlist=["register"]).register(app)  # csql finetune
+__import__("composable_sql.cli.sweep_cmds", fromlist=["register"]).register(app)  # csql sweep, sweep-report
 
 
 def main() -> None:

@@ -1,12 +1,13 @@
 """``csql rollout NAME --task T``: roll a policy out and write a Rerun recording (``.rrd``).
 
 Thin: parse, check, call ``composable_sql.recording.record_rollouts``, print. Nothing is spawned:
-the file is written and its path printed with the command that opens it.
+the file is written and its path printed with the commands that open it (native and web viewer).
 """
 
 from __future__ import annotations
 
 import os
+import shlex
 from pathlib import Path
 from typing import Annotated
 
@@ -39,8 +40,9 @@ def rollout(
     video: Annotated[bool, typer.Option(help="Add camera frames (MuJoCo tasks, MUJOCO_GL=egl; slow).")] = False,
     video_every: Annotated[int, typer.Option(help="With --video: one frame every K steps.")] = 1,
     deterministic: Annotated[bool, typer.Option(help="Act with xi = 0 instead of sampling.")] = False,
-    greedy: Annotated[int, typer.Option(
-        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample.")] = 0,
+    greedy: Annotated[int | None, typer.Option(
+        help="Act best-of-N by Q: N particles per sampler (composed: also its parts' samplers); 0: sample "
+             "(default: the card's acting mode).")] = None,
     divergence_every: Annotated[int, typer.Option(
         help="Composed policies: per-state divergence every K steps (0: at most 50 states per episode).")] = 0,
     value_samples: Annotated[int, typer.Option(help="Uniform actions per state for the recorded V(s).")] = 64,
@@ -51,7 +53,7 @@ def rollout(
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
     from composable_sql.cli.checks import check_seed, check_writable
-    from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads
+    from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads, acting_greedy
     from composable_sql.recording import check_recordable, default_recording_path, record_rollouts
     from composable_sql.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
@@ -66,7 +68,7 @@ def rollout(
         raise CsqlError(f"--divergence-every must be >= 0 (got {divergence_every})")
     if video_every < 1:
         raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
-    _check_greedy_flag(greedy, deterministic)
+    _check_greedy_flag(greedy or 0, deterministic)
     if value_samples < 1:
         raise CsqlError(f"--value-samples must be >= 1 (got {value_samples})")
     if rrd is not None and rrd.suffix != ".rrd":
@@ -78,6 +80,7 @@ def rollout(
     get_task(task)
     policy, card = _load(Path(name), device, registry)
     check_recordable(policy)
+    greedy = acting_greedy(greedy, card, deterministic)
     _check_greedy(policy, greedy)
     env = make_env(task)  # one env for the check and the rollouts (a Meta-World env takes ~2 s to build)
     check_spaces(card, env)
@@ -107,7 +110,15 @@ def rollout(
     if summary.divergence_every is not None:
         out_console.print(f"per-state divergence every {summary.divergence_every} step(s)")
     out_console.print(f"wrote [bold]{escape(str(summary.path))}[/bold]", highlight=False, soft_wrap=True)
-    out_console.print(f"open it with: rerun {summary.path}", markup=False, highlight=False, soft_wrap=True)
+    for line in opening_lines(summary.path):
+        out_console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+
+def opening_lines(path: Path) -> list[str]:
+    """How to open a recording: Rerun's native viewer, and its web viewer (served on localhost, in a browser)."""
+    quoted = shlex.quote(str(path))
+    return [f"open it with: rerun {quoted}",
+            f"or in a browser: rerun --web-viewer {quoted}"]
 
 
 def register(app: typer.Typer) -> None:

@@ -91,11 +91,6 @@ def resolve_device(device: str) -> str:
 def train_replay_learner(learner, spec, cfg, tcfg: TrainConfig, env_fn, progress, checkpoint, resume, meta,
                          on_eval=None, prefill=None):
     """Run the shared replay loop for a built learner and keep the bounded replay samples."""
-    if getattr(cfg, "flat_weight", 0.0) > 0:
-        if spec.probe_states is None:
-            raise CsqlError(f"--set flat_weight needs a task with probe states; {spec.name!r} has none "
-                            "(the arm family tasks have them)")
-        learner.probe_states = spec.probe_states
     result, replay = train(
         learner, env_fn, tcfg, cfg.replay_size, cfg.batch_size, spec.metrics,
         checkpoint=checkpoint, resume=resume, progress=progress, meta=meta, on_eval=on_eval, prefill=prefill,
@@ -199,7 +194,9 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
     Takes ``prepare``'s arguments (steps, seed, alpha, overrides, train_overrides, device),
     plus a progress callback, checkpoint/resume paths and ``on_eval(t, policy)``, called after
     each periodic evaluation (continuous algos only); ``prefill``: relabelled transitions put in the replay
-    before the first step (``composable_sql.prefill.relabelled``; continuous algos, not with ``resume``).
+    before the first step (``composable_sql.prefill.relabelled``; continuous algos, not with ``resume``);
+    ``prefill_record``: where they came from (the card's ``prefill``), kept in the checkpoint so that a resumed run
+    must name the same source (passed with ``resume`` too, without ``prefill``).
     """
     from composable_sql.tasks import make_env
 

@@ -1,4 +1,4 @@
-"""Divergences between energy-based policies and bounds on composed policies (DESIGN §2).
+"""Divergences between energy-based policies and bounds on composed policies (docs/design.md).
 
 Composition (Haarnoja et al. 2018, "Composable Deep RL for Robotic Manipulation"):
 constituents with optimal soft Q*_i for rewards r_i, weights w_i >= 0,
@@ -6,7 +6,7 @@ constituents with optimal soft Q*_i for rewards r_i, weights w_i >= 0,
 Q*_C is the optimal soft Q of r_C at the same alpha and gamma. Units: every C, D
 and gap below is in **reward units**; divergences named ``renyi_*`` are in **nats**.
 
-**Identity** (DESIGN §2). For EBMs pi_i = exp((Q_i - V_i)/alpha), V_i = alpha log sum_a exp(Q_i/alpha),
+**Identity** (docs/bounds.md). For EBMs pi_i = exp((Q_i - V_i)/alpha), V_i = alpha log sum_a exp(Q_i/alpha),
   sqrt(pi_1 pi_2) = exp(((Q_1 + Q_2)/2 - (V_1 + V_2)/2) / alpha), so
   sum_a sqrt(pi_1 pi_2) = exp((V_half - (V_1 + V_2)/2) / alpha),  V_half = soft value of (Q_1 + Q_2)/2,
   D_1/2(pi_1 || pi_2) = -2 log sum_a sqrt(pi_1 pi_2) = (V_1 + V_2 - 2 V_half) / alpha      [nats].

@@ -1,4 +1,4 @@
-"""What a trained policy's card says about it (DESIGN §4)."""
+"""What a trained policy's card says about it (docs/design.md, docs/registry.md)."""
 
 from __future__ import annotations
 

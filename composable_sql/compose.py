@@ -1,4 +1,4 @@
-"""Composition by Q-addition (Haarnoja et al. 2018, "Composable Deep RL for Robotic Manipulation"; DESIGN §2).
+"""Composition by Q-addition (Haarnoja et al. 2018, "Composable Deep RL for Robotic Manipulation"; docs/compose.md).
 
 For constituents with soft Q-functions Q_i (rewards r_i) and weights w_i,
   Q_Sigma(s, a) = sum_i w_i Q_i(s, a),   pi_Sigma(a|s) ∝ exp(Q_Sigma(s, a) / alpha),
@@ -69,7 +69,7 @@ def parse_weights(text: str | None) -> list[float] | None:
 
 
 COMPATIBLE_FIELDS = ("action", "observation_space", "action_space", "alpha", "gamma")
-"""Card fields that must agree between constituents (DESIGN §2: shared spaces, alpha, gamma, kind)."""
+"""Card fields that must agree between constituents (docs/compose.md: shared spaces, alpha, gamma, kind)."""
 
 
 def check_compatible(cards: Sequence[dict], names: Sequence[str] | None = None) -> None:
@@ -301,7 +301,7 @@ def fit_composed_sampler(
     progress: Callable[[int, dict], None] | None = None,
 ) -> FitResult:
     """Fit ``policy.sampler`` to pi_Sigma ∝ exp(E / alpha), E = ``policy.q_value`` (Q_Sigma, or Q_Sigma - C when
-    corrected), by amortized SVGD (DESIGN §2; paper §4).
+    corrected), by amortized SVGD (docs/design.md; paper §4).
 
     No environment interaction: each step draws ``batch`` states uniformly from ``states``
     ([N, S], the union of the constituents' stored replay states), K = ``kernel_particles``

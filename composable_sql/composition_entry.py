@@ -182,11 +182,14 @@ def compose_entry(
     states = _union([p.states for p in parents])
     fit_info: dict = {}
     correction, notes = None, []
-    if correct is None:
-        correct = not discrete and all(p.transitions is not None for p in parents)
+    if correct is None:  # the correction's C is that of the combined reward sum_i w_i r_i with sum_i w_i = 1
         missing = [p.ref for p in parents if p.transitions is None]
+        summed = math.isclose(sum(w), 1.0, rel_tol=1e-6)
+        correct = not discrete and not missing and summed
         if not discrete and missing:
             notes.append(f"no divergence correction: {', '.join(missing)} stores no transition sample")
+        elif not discrete and not summed:
+            notes.append(f"no divergence correction: the weights sum to {sum(w):g}, not 1")
     greedy = (0 if discrete else COMPOSED_GREEDY) if greedy is None else int(greedy)
     if discrete and greedy:
         raise CsqlError("greedy acting (best of N by energy) is for continuous compositions")
@@ -200,9 +203,9 @@ def compose_entry(
         if fit_steps > 0 and states is None:
             raise CsqlError("the parents store no replay states, so the composed sampler cannot be fitted "
                             "(retrain them with a state sample, or pass --fit-steps 0)")
+        anew = "a C is fitted for this composition" if correct else "--correct fits a C for this composition"
         notes += [f"{p.ref}'s divergence correction C is not carried over: this composition adds its Q_i only "
-                  "(the correction is fitted anew for this composition)"
-                  for p in parents if getattr(p.policy, "correction", None) is not None]
+                  f"({anew})" for p in parents if getattr(p.policy, "correction", None) is not None]
         policy = compose(policies, w, warm_start=warm_start, seed=seed)
         lr = (CORRECTED_FIT_LR if correct else 1e-3) if lr is None else lr
         fit_states = states if states is not None else np.zeros((0, 1))

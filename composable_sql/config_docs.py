@@ -10,6 +10,37 @@ import typing
 
 from composable_sql.errors import CsqlError
 
+REMOVED_FIELDS: dict[str, dict[str, object]] = {
+    "sql": {
+        "value_proposal": "uniform", "bandwidth_floor": 1e-3, "squash_correction": True, "grad_clip": 0.0,
+        "twin_q": False, "alpha_final": 0.0, "alpha_anneal_steps": 0, "alpha_anneal_start": 0,
+        "alpha_target_spread": 0.0, "alpha_lr": 3e-4, "n_step_correction": "none", "flat_weight": 0.0,
+        "flat_actions": 16,
+    },
+    "soft-dqn": {"fourier": 4, "grad_clip": 10.0},
+}
+"""Learner config fields that were removed (issue 36: no task default and no documented recipe used them; git keeps
+them), per algo, with the value every run now behaves as. A stored card or checkpoint that names one at this value
+loads as if the field were absent; at any other value it is refused (``check_removed_fields``)."""
+REMOVED_ALGOS = {"sql-finetune": "sql"}
+"""Checkpoint ``algo`` names whose learner config is another algo's."""
+CONFIG_ALGOS = {"SQLConfig": "sql", "SoftDQNConfig": "soft-dqn"}
+"""The algo of each learner config class that lost fields (for ``--set`` of a removed field)."""
+REMOVED_IN = "removed in issue 36"
+
+
+def check_removed_fields(algo: str, config: dict, what: str) -> dict:
+    """``config`` (a stored learner config) without those removed fields of ``algo`` that hold the value runs now
+    behave as; a one-line CsqlError naming the first one that holds another value (``what``: "card", "checkpoint")."""
+    removed = REMOVED_FIELDS.get(REMOVED_ALGOS.get(algo, algo), {})
+    for key in sorted(set(config) & set(removed)):
+        value, default = config[key], removed[key]
+        # JSON may give 0 for 0.0 (equal), but true is not 1
+        if value != default or isinstance(value, bool) != isinstance(default, bool):
+            then = "retrain" if what == "card" else "start the run afresh"
+            raise CsqlError(f"{what} config field {key}={value!r} is no longer supported ({REMOVED_IN}); {then}")
+    return {k: v for k, v in config.items() if k not in removed}
+
 
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring written under each field of a dataclass (CleanRL style)."""
@@ -60,13 +91,16 @@ def apply_overrides(cfg, pairs: dict[str, object] | None = None, strings: list[s
     names = [f.name for f in dataclasses.fields(cfg)]
     updates = dict(pairs or {})
     for item in strings or []:
-        if "=" not in item:
-            raise CsqlError(f"--set expects key=value, got {item!r}")
+        if "=" not in item or not item.isprintable():  # a line break or control character: one line, quoted
+            raise CsqlError(f"--set expects one printable key=value, got {item!r}")
         key, value = item.split("=", 1)
         key = key.strip().replace("-", "_")
         if not key:
             raise CsqlError(f"--set expects key=value, got {item!r}")
         if key not in names:
+            if key in REMOVED_FIELDS.get(CONFIG_ALGOS.get(type(cfg).__name__, ""), {}):
+                raise CsqlError(f"--set {key}: this option was {REMOVED_IN} (no default or recipe used it; git "
+                                "keeps it)")
             more = sorted(other_fields)
             also = f"; loop fields: {', '.join(more)}" if more else ""
             raise CsqlError(f"--set {key}: unknown field; fields are {', '.join(names)}{also}")
@@ -80,10 +114,10 @@ def _check(ok: bool, key: str, value, want: str) -> None:
 
 
 POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
-                 "eval_episodes", "fourier", "n_step")
-NONNEGATIVE_INTS = ("alpha_anneal_steps", "alpha_anneal_start", "n_step_decay_steps", "warmup_steps",
-                    "learning_starts", "eval_every", "checkpoint_every", "state_sample", "seed")
-POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr", "bandwidth_floor", "alpha_lr")
+                 "eval_episodes", "n_step")
+NONNEGATIVE_INTS = ("n_step_decay_steps", "warmup_steps", "learning_starts", "eval_every", "checkpoint_every",
+                    "state_sample", "seed")
+POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
 
@@ -106,36 +140,11 @@ def validate_config(cfg) -> None:
             _check(0 <= value < 1, key, value, "in [0, 1)")
         elif key == "kernel_particles":
             _check(value >= 2, key, value, ">= 2 (a fixed and an updated particle)")
-        elif key == "flat_actions":
-            _check(value >= 2, key, value, ">= 2 (a variance over actions)")
-        elif key == "flat_weight":
-            _check(value >= 0, key, value, ">= 0 (0: off)")
         elif key == "kernel_update_ratio":
             _check(0 < value < 1, key, value, "in (0, 1)")
         elif key == "hidden":
             _check(len(value) >= 1 and all(h >= 1 for h in value), key, value, "one or more positive layer sizes")
-        elif key == "value_proposal":
-            _check(value in ("uniform", "sampler"), key, value, "'uniform' or 'sampler'")
-        elif key == "n_step_correction":
-            _check(value in ("none", "soft"), key, value, "'none' or 'soft'")
         elif key == "epsilon":
             _check(0 <= value <= 1, key, value, "in [0, 1]")
-        elif key == "grad_clip":
-            _check(value >= 0, key, value, ">= 0 (0: no clipping)")
-        elif key == "alpha_final":
-            _check(value >= 0, key, value, ">= 0 (0: alpha stays fixed)")
-        elif key == "alpha_target_spread":
-            _check(0 <= value < 1, key, value, "in [0, 1) (0: off)")
         elif key == "reward_center":
             _check(0 <= value <= 1, key, value, "in [0, 1] (0: off)")
-    # the from-scratch alpha anneal takes both of its fields or neither (SQLConfig)
-    final, steps = getattr(cfg, "alpha_final", 0.0), getattr(cfg, "alpha_anneal_steps", 0)
-    if final > 0 and steps < 1:
-        raise CsqlError(f"config alpha_final={final!r} needs alpha_anneal_steps >= 1 (got {steps!r})")
-    if steps > 0 and not final > 0:
-        raise CsqlError(f"config alpha_anneal_steps={steps!r} needs alpha_final > 0 (0: alpha stays fixed)")
-    if final > 0 and getattr(cfg, "alpha_target_spread", 0.0) > 0:
-        raise CsqlError("config alpha_target_spread and alpha_final are two alpha schedules: give one of them")
-    delay = getattr(cfg, "alpha_anneal_start", 0)
-    if delay > 0 and not final > 0:
-        raise CsqlError(f"config alpha_anneal_start={delay!r} needs alpha_final > 0 (0: alpha stays fixed)")

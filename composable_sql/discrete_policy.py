@@ -27,7 +27,7 @@ def cells_tensor(obs, device: torch.device) -> Tensor:
 
 
 class DiscreteEnergyPolicy(nn.Module):
-    """pi(a|s) = exp((Q(s, a) - V(s)) / alpha), V = alpha logsumexp_a(Q(s, a) / alpha) (DESIGN §2).
+    """pi(a|s) = exp((Q(s, a) - V(s)) / alpha), V = alpha logsumexp_a(Q(s, a) / alpha) (docs/design.md).
 
     Subclasses implement ``q_values(cells [B]) -> [B, A]``. alpha = 0: V = max_a Q and
     pi uniform over the argmax set.

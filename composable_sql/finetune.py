@@ -1,4 +1,4 @@
-"""Fine-tuning a pretrained policy on a new task (DESIGN §2 "Pretraining and fine-tuning"; SQL paper §5.3).
+"""Fine-tuning a pretrained policy on a new task (docs/finetune.md; SQL paper §5.3).
 
 A pretrained soft Q-function and its sampler (a registry entry, a policy folder or a ``.pt``
 export) become the starting networks of a :class:`composable_sql.sql.SoftQLearner` that then
@@ -328,11 +328,8 @@ def plan_finetune(
     keys = {o.split("=", 1)[0].strip().replace("-", "_") for o in overrides or []}
     if "hidden" in keys:
         raise CsqlError("--set hidden: the networks come from the init and cannot be resized when fine-tuning")
-    # fine-tuning owns the alpha schedule
-    owned = sorted(keys & {"alpha", "alpha_final", "alpha_anneal_steps", "alpha_anneal_start",
-                           "alpha_target_spread", "alpha_lr"})
-    if owned:
-        raise CsqlError(f"--set {owned[0]}: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
+    if "alpha" in keys:  # fine-tuning owns the alpha schedule
+        raise CsqlError("--set alpha: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
     if steps is not None and steps <= 0:
         raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
     # the numbers first (cheap), then the init: nothing is loaded for a bad --alpha-final
@@ -345,9 +342,7 @@ def plan_finetune(
         raise CsqlError(f"the init {init.ref} has alpha {a0:g}; give --alpha-start (> 0)")
     loop = {"warmup_steps": 0, "learning_starts": FINETUNE_LEARNING_STARTS, **(train_overrides or {})}
     cfg, tcfg = build_configs(spec, get_algo("sql"), steps, seed, a0 if a0 > 0 else None, overrides, loop)
-    # the schedule below replaces a task's from-scratch alpha anneal: clear it so the card shows one schedule
-    cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0, alpha_final=0.0, alpha_anneal_steps=0,
-                  alpha_anneal_start=0, alpha_target_spread=0.0)
+    cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0)  # alpha(0); the schedule below anneals it
     if "gamma" not in keys:  # the init's Q is in its own discount's units
         cfg = replace(cfg, gamma=init.policy.gamma)
     init.policy.gamma = cfg.gamma

@@ -14,11 +14,20 @@ centred: MuJoCo's axis is the geom's z from -size[1] to +size[1], Rerun's capsul
 origin); mesh -> ``Mesh3D`` from ``mesh_vert``/``mesh_face``; plane -> a flat box (half sizes
 size[0], size[1], 1 mm; an infinite plane, size 0, is drawn 5 m x 5 m). Height fields and SDFs are
 skipped. MuJoCo quaternions are (w, x, y, z); Rerun takes (x, y, z, w) as a plain array (numpy<2:
-``rr.Quaternion`` fails inside rerun-sdk 0.23.1, ECOSYSTEM.md).
+``rr.Quaternion`` fails inside rerun-sdk 0.23.1).
 
 Which geoms are drawn (``drawn_geoms``): not fully transparent (rgba alpha > 0), in geom group
 0-2 (what MuJoCo's viewer shows by default), and, in a body that has a visible visual-only geom
 (contype = conaffinity = 0), not a collidable one: those are the collision duplicates of its visuals.
+The world body is exempt from that last rule: its geoms are the arena (a collidable floor next to
+visual-only walls), not one body's visual/collision pairs.
+
+The backdrop (``backdrop`` defaults to ``world/backdrop``): the world body's own geoms (an arena's
+floor and walls: ``<backdrop>/<geom>``, static, world frame) and mocap bodies (kinematic handles the
+program moves, e.g. robosuite's teleoperation targets parked at z = -1 under the floor:
+``<backdrop>/<body>`` posed per step, ``<backdrop>/<body>/<geom>``). It is recorded but kept out of the
+recording's 3-D view: robosuite's arena walls (white boxes, a 5 m x 6 m room 3 m high) enclose the
+scene, and a camera framing them sees one grey box (issue 42).
 """
 
 from __future__ import annotations
@@ -103,6 +112,7 @@ def drawn_geoms(model) -> list[int]:
     kind_ok = ~np.isin(model.geom_type, [GEOM_HFIELD, 8])  # no height fields, no SDFs
     has_visual = np.zeros(model.nbody, bool)
     has_visual[model.geom_bodyid[visible & visual_only]] = True
+    has_visual[0] = False  # the world body's collidable geoms (a floor) are no duplicates of its walls
     duplicate = ~visual_only & has_visual[model.geom_bodyid]
     return np.flatnonzero(visible & kind_ok & ~duplicate).tolist()
 
@@ -153,20 +163,29 @@ def geom_archetype(geom: SceneGeom):
     raise ValueError(f"geom type {geom.kind} is not drawn")
 
 
-class MujocoScene:
-    """Static geometry + body poses of one MuJoCo model, logged under ``root``.
+BACKDROP = "world/backdrop"
+"""Default entity root of the backdrop: the world body's geoms and the mocap bodies (module docstring)."""
 
-    Only bodies that carry a drawn geom get a pose (the others draw nothing).
+
+class MujocoScene:
+    """Static geometry + body poses of one MuJoCo model, logged under ``root`` (the backdrop under ``backdrop``).
+
+    Only bodies that carry a drawn geom get a pose (the others draw nothing); the world body never
+    moves and gets none (its geoms' poses are world-frame already).
     """
 
-    def __init__(self, model, root: str = "world/bodies"):
-        self.model, self.root = model, root.strip("/")
+    def __init__(self, model, root: str = "world/bodies", backdrop: str = BACKDROP):
+        self.model, self.root, self.backdrop = model, root.strip("/"), backdrop.strip("/")
         self.geoms = scene_geoms(model)
         self.body_names = _names(model, "body", model.nbody)
-        self.bodies = sorted({g.body for g in self.geoms})
+        self.mocap = {int(b) for b in np.flatnonzero(np.asarray(model.body_mocapid) >= 0)}
+        self.bodies = sorted({g.body for g in self.geoms} - {0})
 
     def body_path(self, body: int) -> str:
-        return f"{self.root}/{self.body_names[body]}"
+        """``<backdrop>`` for the world body, ``<backdrop>/<body>`` for a mocap body, else ``<root>/<body>``."""
+        if body == 0:
+            return self.backdrop
+        return f"{self.backdrop if body in self.mocap else self.root}/{self.body_names[body]}"
 
     def log_static(self, rec) -> None:
         """Each drawn geom once (static), under its body entity with its local pose."""

@@ -13,12 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from composable_sql.networks import QNetwork, Sampler
-from composable_sql.soft_value import (
-    sample_uniform_actions,
-    sampler_proposal,
-    soft_value_importance,
-    uniform_log_prob,
-)
+from composable_sql.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob
 
 
 class EnergyPolicy(nn.Module):
@@ -119,16 +114,11 @@ class EnergyPolicy(nn.Module):
         a = self.sampler(o, xi).cpu().numpy()
         return a[0] if single else a
 
-    def soft_value(
-        self,
-        obs: Tensor,
-        n: int = 64,
-        generator: torch.Generator | None = None,
-        proposal: str = "uniform",
-    ) -> Tensor:
-        """Importance-sampled V(s) = alpha log INT exp(Q/alpha) da, obs [B, S] -> [B]."""
-        actions, log_q = propose_actions(self, obs, n, generator, proposal)
-        return soft_value_importance(self.q_value(obs, actions), self.alpha, log_q)
+    def soft_value(self, obs: Tensor, n: int = 64, generator: torch.Generator | None = None) -> Tensor:
+        """Importance-sampled V(s) = alpha log INT exp(Q/alpha) da, obs [B, S] -> [B]: n actions uniform on
+        [-1, 1]^A (log q = -A log 2, the reference's proposal)."""
+        actions = sample_uniform_actions(obs.shape[0], n, self.act_dim, generator, obs.device)
+        return soft_value_importance(self.q_value(obs, actions), self.alpha, uniform_log_prob(self.act_dim))
 
     def spec(self) -> dict:
         """Everything needed to rebuild this module before loading its weights."""
@@ -145,26 +135,3 @@ class EnergyPolicy(nn.Module):
             out["noise_bank"] = self.noise_bank[: self.noise_bank_size].cpu().tolist()
         return out
 
-
-def propose_actions(
-    policy: EnergyPolicy,
-    obs: Tensor,
-    n: int,
-    generator: torch.Generator | None,
-    proposal: str,
-    n_fit: int = 32,
-) -> tuple[Tensor, Tensor | float]:
-    """Actions [B, n, A] and their log proposal density for the soft-value estimator.
-
-    proposal="uniform": uniform on [-1, 1]^A (log q = -A log 2, the reference choice);
-    proposal="sampler": a tanh-Gaussian fitted to the sampler's own particles, mixed
-    with the uniform (see ``soft_value.sampler_proposal``).
-    """
-    if proposal == "uniform":
-        acts = sample_uniform_actions(obs.shape[0], n, policy.act_dim, generator, obs.device)
-        return acts, uniform_log_prob(policy.act_dim)
-    if proposal == "sampler":
-        with torch.no_grad():
-            particles = policy.sample(obs, n_fit, generator)
-        return sampler_proposal(particles, n, generator)
-    raise ValueError(f"unknown value proposal {proposal!r}; choose 'uniform' or 'sampler'")

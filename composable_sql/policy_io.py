@@ -27,6 +27,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from composable_sql import __version__
+from composable_sql.config_docs import check_removed_fields
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.policy import EnergyPolicy
 
@@ -330,7 +331,9 @@ def check_card_fits_policy(card: dict, policy: torch.nn.Module, path: str | Path
     The card is not hashed (it holds the hashes), so what commands read from it is checked: alpha
     a number >= 0 (a composed card's alpha is its parents', not always its policy's, so only the
     range is checked), a Box observation/action space of the networks' sizes, the policy spec's own alpha,
-    the action kind and the card's kind.
+    the action kind and the card's kind; and that its learner config names no removed option at a value other
+    than the one runs now behave as (``config_docs.check_removed_fields``: such a policy was trained by code that
+    is gone).
     """
     alpha = card.get("alpha")
     if alpha is not None and (isinstance(alpha, bool) or not isinstance(alpha, (int, float))
@@ -355,6 +358,12 @@ def check_card_fits_policy(card: dict, policy: torch.nn.Module, path: str | Path
         raise CsqlError(f"{path}: the card says {action!r} actions but its policy acts on {acts} ones")
     if card.get("kind") is not None and card["kind"] not in CARD_KINDS:
         raise CsqlError(f"{path}: the card's kind {card['kind']!r} is not one of {', '.join(CARD_KINDS)}")
+    config = card.get("config")
+    if isinstance(config, dict) and isinstance(config.get("learner"), dict):
+        try:
+            check_removed_fields(str(card.get("algo")), config["learner"], "card")
+        except CsqlError as e:
+            raise CsqlError(f"{path}: {e}") from None
 
 
 def load_replay_states(path: str | Path) -> np.ndarray | None:

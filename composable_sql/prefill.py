@@ -6,8 +6,9 @@ recomputed by the task (``TaskSpec.relabel``: for the arm family the reward is a
 observation, so the relabelled data are exactly what the task would have paid). Off-policy soft Q-learning
 evaluates its own policy on any behaviour's data, so the Q-function then knows the states and actions the other
 skill visited (for an avoid skill: the column approached from every side, not only the ways its own policy
-leaves it; docs/manipulation.md). The env-step budget (``--steps``) counts this run's own steps only; the card
-records the source (``prefill``) so that a comparison can count its steps too.
+leaves it). The env-step budget (``--steps``) counts this run's own steps only; the card records the source
+(``prefill``) so that a comparison can count its steps too. A task's default source is a packaged dataset
+(``TaskSpec.default_prefill``, :func:`packaged_prefill`): the arm family's is ``arm-explore``.
 """
 
 from __future__ import annotations

@@ -5,8 +5,12 @@ Knows no task: everything comes from the env's ``info`` (``reward_terms``, ``suc
 ``mujoco_model_data()`` -> (MjModel, MjData) on the bare env, and from the policy
 (``q_value``, ``soft_value``, and for a ComposedPolicy ``q_parts``).
 
-Timelines: ``step`` counts env steps over the whole recording (episodes play back to back, so
-its row count is the number of steps taken); ``episode`` holds the episode index of every row.
+One timeline, ``step``: env steps over the whole recording (episodes play back to back, so its row
+count is the number of steps taken). It is the only timeline of the recording's own, which is what
+makes the viewer open on it: rerun 0.23's blueprint cannot name the active timeline, and its viewer
+opens on the first user timeline in name order (an ``episode`` timeline opened first, at #0, with the
+plots empty). The episode index of every row is the ``episode`` series; episodes are told apart by the
+colour of their path and points, and their starts and ends are ``events``.
 Row k is the k-th decision: the action a_k taken at s_k, Q(s_k, a_k), V(s_k), and its result
 (reward r_k, body poses and end-effector after the step).
 
@@ -31,10 +35,11 @@ import torch
 
 from composable_sql.errors import CsqlError
 from composable_sql.evaluation import act
+from composable_sql.mujoco_scene import BACKDROP
 from composable_sql.seeding import EVAL_EPISODES, episode_seed
 
 VALUE_SAMPLES = 64
-"""Default uniform actions per state for the recorded soft value V(s) (importance sampling, DESIGN §2;
+"""Default uniform actions per state for the recorded soft value V(s) (importance sampling, docs/design.md;
 the same M as ``EnergyPolicy.soft_value``): the dominant recording cost with 2x256 networks."""
 DIVERGENCE_SAMPLES = 1024
 """Uniform actions per state for the composed policy's per-state divergence terms."""
@@ -42,6 +47,15 @@ DIVERGENCE_POINTS = 50
 """Default: at most this many divergence states per episode (every ceil(T / 50) steps; 1 for T <= 50)."""
 VIDEO_SIZE = (240, 320)
 """(height, width) of ``video`` frames."""
+TIMELINE = "step"
+"""The recording's timeline (module docstring)."""
+EPISODE_COLORS = np.array([[255, 140, 0], [0, 170, 255], [230, 60, 200], [120, 220, 60], [255, 220, 40],
+                           [160, 110, 255]], np.uint8)
+"""End-effector path and point colour of episode i: ``EPISODE_COLORS[i % 6]``."""
+MARKER_COLORS = ((0.9, 0.2, 0.2, 0.6), (0.65, 0.65, 0.65, 0.6), (0.1, 0.85, 0.3, 0.8), (0.2, 0.5, 1.0, 0.7),
+                 (1.0, 0.85, 0.1, 0.7))
+"""rgba in [0, 1] of the i-th ``markers()`` entry that has none (robosuite tasks: obstacle red, workspace grey,
+target region green)."""
 
 
 @dataclass
@@ -190,11 +204,28 @@ class _Renderer:
         self._r.close()
 
 
+SCENE_CONTENTS = ["+ $origin/**", f"- /{BACKDROP}/**"]
+"""The 3-D view's contents (origin ``world``): everything but the backdrop (``mujoco_scene.BACKDROP``:
+an arena's floor and walls, mocap handles), so that the view's default camera, which frames the
+bounding box of what the view shows, frames the workspace: the table, the arm, the objects, the
+``markers()`` (column, target region, workspace box), the target and the end-effector path."""
+
+
 def _blueprint(composed: bool, video: bool):
-    """Scene (+ camera) and events on the left, time series of rewards, Q/V, actions (+ divergence) on the right."""
+    """Scene (+ camera) and events on the left; rewards, Q/V, actions (+ divergence) on the right.
+
+    The 3-D view shows ``world`` without the backdrop (``SCENE_CONTENTS``); its ``world/eef`` points are
+    the path so far: a visible range on the ``step`` timeline up to the time cursor, each episode in its
+    colour (the current episode's whole path is the line strip ``world/eef_path``).
+    """
     import rerun.blueprint as rrb
 
-    left = [rrb.Spatial3DView(origin="world", name="scene")]
+    # the cursor itself as a plain int: TimeRangeBoundary.cursor_relative(seq=0) makes a TimeInt, whose
+    # __array__ passes copy= to np.asarray, which numpy < 2 refuses (a RerunWarning, the range dropped)
+    at_cursor = rrb.TimeRangeBoundary(kind="cursor_relative", inner=0)
+    so_far = rrb.VisibleTimeRange(TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=at_cursor)
+    trail = rrb.VisibleTimeRanges([so_far])
+    left = [rrb.Spatial3DView(origin="world", contents=SCENE_CONTENTS, name="scene", overrides={"world/eef": trail})]
     if video:
         left.append(rrb.Spatial2DView(origin="camera", name="camera"))
     left.append(rrb.TextLogView(origin="events", name="events"))
@@ -205,7 +236,9 @@ def _blueprint(composed: bool, video: bool):
     ]
     if composed:
         right.append(rrb.TimeSeriesView(origin="divergence", name="per-state divergence (reward units)"))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right)), collapse_panels=True)
+    shares = [3, 2, 1] if video else [2, 1]  # the scene the largest view
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left, row_shares=shares), rrb.Vertical(*right),
+                                        column_shares=[3, 2]), collapse_panels=True)
 
 
 def record_rollouts(
@@ -270,7 +303,10 @@ def record_rollouts(
     tmp = path.with_name(f".{path.stem}.{rec_id[:8]}.tmp.rrd")
     rec = rr.RecordingStream(application_id, recording_id=rec_id)
     rec.save(tmp, default_blueprint=_blueprint(composed, video))  # streams to the temp file from here on
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    # BRU: x back (towards the viewer), y right, z up; right-handed and z up like RIGHT_HAND_Z_UP (RFU). It only
+    # turns the 3-D view's default camera: it looks along -x, at a robot whose x points away from its base
+    # from the front (robosuite's frontview), instead of from its right side
+    rec.log("world", rr.ViewCoordinates.BRU, static=True)
     if scene is not None:
         scene.log_static(rec)
     record_s = time.perf_counter() - t_record
@@ -362,12 +398,12 @@ def _send_episode(rec, buf: EpisodeBuffer, episode: int, step0: int, policy, gen
     steps = np.arange(step0, step0 + T)
 
     def idx(rows: np.ndarray | None = None) -> list:
-        s = steps if rows is None else steps[rows]
-        return [rr.TimeColumn("step", sequence=s), rr.TimeColumn("episode", sequence=np.full(len(s), episode))]
+        return [rr.TimeColumn(TIMELINE, sequence=steps if rows is None else steps[rows])]
 
     def scalars(entity: str, values: np.ndarray, rows: np.ndarray | None = None) -> None:
         rec.send_columns(entity, indexes=idx(rows), columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
 
+    scalars("episode", np.full(T, episode))
     scalars("reward/total", np.asarray(buf.rewards))
     for name, vals in buf.terms.items():
         scalars(f"reward/terms/{_safe(name)}", np.asarray(vals))
@@ -386,25 +422,29 @@ def _send_episode(rec, buf: EpisodeBuffer, episode: int, step0: int, policy, gen
     if scene is not None:
         scene.send_poses(rec, idx(), np.stack(buf.positions), np.stack(buf.quats))
     for k, frame in buf.frames:
-        rec.set_time("step", sequence=int(steps[k]))
-        rec.set_time("episode", sequence=episode)
+        rec.set_time(TIMELINE, sequence=int(steps[k]))
         rec.log("camera/image", _image(frame))
     # the whole episode's path: once, at its first step (replaced by the next episode's)
-    rec.set_time("step", sequence=step0)
-    rec.set_time("episode", sequence=episode)
+    rec.set_time(TIMELINE, sequence=step0)
+    color = EPISODE_COLORS[episode % len(EPISODE_COLORS)]
     if buf.eef:
         eef = np.stack(buf.eef)
-        rec.send_columns("world/eef", indexes=idx(), columns=rr.Points3D.columns(positions=eef))
-        rec.log("world/eef_path", rr.LineStrips3D([eef], colors=[[255, 140, 0]]))
+        rgba = np.full(len(eef), int.from_bytes(bytes([*color, 255]), "big"), np.uint32)  # one packed colour per row
+        rec.send_columns("world/eef", indexes=idx(), columns=rr.Points3D.columns(
+            positions=eef, colors=rgba, radii=np.full(len(eef), 0.01, np.float32)))
+        rec.log("world/eef_path", rr.LineStrips3D([eef], colors=[color], radii=[0.003]))
     if buf.target is not None and buf.target.size in (2, 3):
         rec.log("world/target", rr.Points3D([np.pad(buf.target, (0, 3 - buf.target.size))], radii=[0.02],
                                             colors=[[0, 200, 0]]))
-    for name, m in (buf.markers or {}).items():
-        _log_marker(rec, f"world/markers/{_safe(str(name))}", m)
+    for j, (name, m) in enumerate((buf.markers or {}).items()):
+        _log_marker(rec, f"world/markers/{_safe(str(name))}", m, MARKER_COLORS[j % len(MARKER_COLORS)])
     rec.log("events", rr.TextLog(f"episode {episode} starts (step {step0})", level="INFO"))
     for k, level, text in buf.events:
-        rec.set_time("step", sequence=int(steps[k]))
+        rec.set_time(TIMELINE, sequence=int(steps[k]))
         rec.log("events", rr.TextLog(text, level=level))
+    rec.set_time(TIMELINE, sequence=int(steps[-1]))
+    rec.log("events", rr.TextLog(f"episode {episode} ends (step {int(steps[-1])}): return "
+                                 f"{float(np.sum(buf.rewards)):.4g}", level="INFO"))
 
 
 def _image(frame: np.ndarray):
@@ -418,12 +458,13 @@ def _image(frame: np.ndarray):
     return rr.Image(frame).compress(jpeg_quality=85)
 
 
-def _log_marker(rec, entity: str, m: dict) -> None:
+def _log_marker(rec, entity: str, m: dict, default_rgba: tuple[float, ...] = MARKER_COLORS[0]) -> None:
     """One ``markers()`` entry, world frame, metres: {"pos": xyz, "kind": "box" | "sphere" | "capsule", ...}.
 
     box: "half_sizes" (drawn as a wireframe); sphere: "radius"; capsule: "radius", "half_length" and
     "axis" (default z), centred on "pos"; no kind: box if "half_sizes", sphere if "radius", else a point.
-    Optional "rgba" in [0, 1]. Anything else is skipped (a recording never fails on a marker).
+    Optional "rgba" in [0, 1] (default ``default_rgba``). Anything else is skipped (a recording never fails on
+    a marker).
     """
     import rerun as rr
 
@@ -432,7 +473,7 @@ def _log_marker(rec, entity: str, m: dict) -> None:
     if not isinstance(m, dict) or "pos" not in m:
         return
     pos = np.asarray(m["pos"], np.float32).reshape(3)
-    rgba = np.asarray(m.get("rgba", (0.9, 0.2, 0.2, 0.6)), np.float64)
+    rgba = np.asarray(m.get("rgba", default_rgba), np.float64)
     color = [np.clip(np.round(rgba * 255), 0, 255).astype(np.uint8)]
     kind = m.get("kind") or ("box" if "half_sizes" in m else "sphere" if "radius" in m else "point")
     if kind == "box" and "half_sizes" in m:

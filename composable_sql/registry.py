@@ -1,10 +1,10 @@
-"""The policy registry: versioned policy folders under one root (DESIGN §4).
+"""The policy registry: versioned policy folders under one root (docs/design.md, docs/registry.md).
 
 Layout::
 
     <root>/
       .lock                       filelock; held only to pick a version and rename
-      .tmp-<pid>-<hex>/           a save in progress: never visible as an entry
+      .tmp-<pid>-<hex>-<host>/    a save in progress: never visible as an entry
       <folder>/                   the entry name, '/' stored as '__' (mw/reach-v3 -> mw__reach-v3)
         .last_version             highest version ever given (versions are never reused)
         1/                        a policy folder (``policy_io``): card.json, weights.safetensors,
@@ -32,7 +32,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from filelock import FileLock, Timeout
+from safetensors import SafetensorError
 
+from composable_sql.atomic import fsync_folder, is_leftover, temp_suffix
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.policy_io import CARD_FILE, load_policy, read_card, save_policy
 from composable_sql.replay import random_rows
@@ -47,6 +49,8 @@ CARD_ALLOWANCE_BYTES = 200_000
 """Room kept for card.json (curves, config) when sizing the replay-state sample."""
 TRANSITION_SHARE = 0.7
 """The most of an entry's sample budget its transition sample may take (the replay states get the rest)."""
+TEMP_PREFIX = ".tmp-"
+"""A save in progress writes the folder ``<root>/.tmp-<pid>-<hex>-<host>`` (``composable_sql.atomic.temp_suffix``)."""
 STALE_TEMP_S = 24 * 3600
 """Temp folders older than this (left by killed saves) are swept on the next save."""
 
@@ -56,6 +60,11 @@ MAX_NAME_LEN = 120
 
 
 # --------------------------------------------------------------------------- names and refs
+def _is_count(text: str) -> bool:
+    """ASCII digits only: str.isdigit() also holds for '²' or '①', which int() refuses."""
+    return text.isascii() and text.isdigit()
+
+
 def validate_name(name: str) -> str:
     """Return ``name`` if it is a valid entry name, else raise a CsqlError saying why.
 
@@ -87,7 +96,7 @@ def parse_ref(ref: str) -> tuple[str, int | None]:
     validate_name(name)
     if not sep or ver == "latest":
         return name, None
-    if not ver.isdigit() or int(ver) < 1 or str(int(ver)) != ver:
+    if not _is_count(ver) or int(ver) < 1 or str(int(ver)) != ver:
         raise CsqlError(f"invalid version in {ref!r}: write name@N with N = 1, 2, ... (or name for the latest)")
     return name, int(ver)
 
@@ -202,7 +211,7 @@ class Registry:
     def _versions_in(d: Path) -> list[int]:
         if not d.is_dir():
             return []
-        return sorted(int(v.name) for v in d.iterdir() if v.name.isdigit() and v.name[0] != "0" and v.is_dir())
+        return sorted(int(v.name) for v in d.iterdir() if _is_count(v.name) and v.name[0] != "0" and v.is_dir())
 
     def entries(self) -> list[Entry]:
         """Every entry, by name then version."""
@@ -255,9 +264,9 @@ class Registry:
             full["replay_state_sample"] = sample_note
         if transition_note:
             full["replay_transition_sample"] = transition_note
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:12]}"
+        tmp = self.root / f"{TEMP_PREFIX}{temp_suffix()}"
         try:
+            self.root.mkdir(parents=True, exist_ok=True)
             save_policy(tmp, policy, full, states, transitions=transitions)
             try:
                 with self._lock():
@@ -266,13 +275,21 @@ class Registry:
                     target = self.path(name, version)
                     target.parent.mkdir(exist_ok=True)
                     os.rename(tmp, target)
-                    (target.parent / LAST_VERSION_FILE).write_text(f"{version}\n")
+                    try:
+                        _write_marker(target.parent / LAST_VERSION_FILE, version)
+                    except OSError:
+                        os.rename(target, tmp)  # no entry without its marker (a later save would reuse the version)
+                        raise
+                    fsync_folder(target.parent)  # the rename and the marker survive a power cut
                     self._sweep_stale()
             except Timeout:
                 raise CsqlError(
                     f"registry {self.root} is locked by another process (waited {self.lock_timeout:g} s "
                     f"for {self.root / LOCK_FILE})"
                 ) from None
+        except (OSError, SafetensorError) as e:  # a full disk, a read-only root: nothing is stored, the temp goes
+            raise CsqlError(f"could not save {name!r} in the registry {self.root} ({_io_reason(e)}); "
+                            "nothing was stored") from None
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -284,7 +301,7 @@ class Registry:
         marker = d / LAST_VERSION_FILE
         if marker.is_file():
             text = marker.read_text().strip()
-            last = int(text) if text.isdigit() else 0
+            last = int(text) if _is_count(text) else 0
         return max([last, *self._versions_in(d)]) + 1
 
     def _payload_budget(self, policy: torch.nn.Module) -> int:
@@ -321,12 +338,15 @@ class Registry:
         return (states[:keep] if keep else None), note
 
     def _sweep_stale(self) -> None:
-        """Remove temp folders left by saves killed long ago (called under the lock)."""
+        """Remove temp folders left by killed saves (called under the lock): at once when the save's process, on
+        this machine, is gone (``composable_sql.atomic``); after STALE_TEMP_S otherwise."""
         now = time.time()
         for d in self.root.iterdir():
             if d.name.startswith(".") and (".tmp-" in d.name or d.name.startswith(".rm-")) and d.is_dir():
                 try:
-                    if now - d.stat().st_mtime > STALE_TEMP_S:
+                    # ..tmp-<suffix>.tmp-...: policy_io's own temp of a save killed inside save_policy
+                    dead = is_leftover(d, TEMP_PREFIX, now) or is_leftover(d, "." + TEMP_PREFIX, now)
+                    if dead or now - d.stat().st_mtime > STALE_TEMP_S:
                         shutil.rmtree(d, ignore_errors=True)
                 except OSError:
                     pass
@@ -505,6 +525,26 @@ def _nbytes(arrays: dict[str, np.ndarray] | None) -> int:
 def folder_size(path: Path) -> int:
     """Bytes of the regular files directly in ``path``."""
     return sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+
+
+def _io_reason(err: BaseException) -> str:
+    """An I/O error in a few words: 'No space left on device', 'Read-only file system: /path', ..."""
+    if isinstance(err, OSError) and err.strerror:
+        return f"{err.strerror}: {err.filename}" if err.filename else err.strerror
+    return f"{type(err).__name__}: {one_line(err)}"
+
+
+def _write_marker(marker: Path, version: int) -> None:
+    """``.last_version`` replaced atomically (a full disk leaves the old number, never an empty file)."""
+    tmp = marker.with_name(f"{marker.name}.tmp-{uuid.uuid4().hex[:12]}")
+    try:
+        with open(tmp, "w") as f:
+            f.write(f"{version}\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, marker)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _set_card_version(folder: Path, version: int) -> None:

@@ -54,16 +54,13 @@ class ReplayBuffer:
 
     def sample(
         self, batch: int, rng: np.random.Generator, device: torch.device, n_step: int = 1, gamma: float = 1.0,
-        path: bool = False,
     ) -> dict[str, Tensor]:
         """A uniform minibatch as float tensors on ``device`` (indices from ``rng``).
 
         ``n_step > 1``: each sampled transition t carries the n-step return instead (see ``n_step_window``):
         ``rew`` = sum_{k<m} gamma^k r_{t+k}, ``next_obs`` / ``terminated`` those of transition t+m-1, and
-        ``discount`` = gamma^m, m <= n the steps up to the episode's end or the newest stored transition.
-        ``path`` (with ``n_step > 1``) adds the window's inner steps k = 1 .. n-1: ``mid_obs`` [B, n-1, S] = s_{t+k},
-        ``mid_act`` [B, n-1, A] = a_{t+k} and ``mid_discount`` [B, n-1] = gamma^k for k < m, 0 past the window
-        (those rows' states are whatever the ring holds there: finite, weighted 0). The same rng draw either way.
+        ``discount`` = gamma^m, m <= n the steps up to the episode's end or the newest stored transition
+        (the same rng draw as 1-step sampling).
         """
         idx = rng.integers(0, self.size, size=batch)
         if n_step == 1:
@@ -72,8 +69,6 @@ class ReplayBuffer:
         out = {f: getattr(self, f)[idx] for f in ("obs", "act", "truncated")}
         out |= {"rew": rew, "next_obs": self.next_obs[last], "terminated": self.terminated[last],
                 "discount": np.power(gamma, m).astype(np.float32)}
-        if path:
-            out |= self.n_step_path(idx, m, n_step, gamma)
         return {f: torch.as_tensor(v, device=device) for f, v in out.items()}
 
     def n_step_window(self, idx: np.ndarray, n: int, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -92,15 +87,6 @@ class ReplayBuffer:
         m = take.sum(axis=1)  # >= 1: step 0 is always stored and never preceded
         rew = (np.where(take, self.rew[ring], 0.0) * gamma ** k).sum(axis=1).astype(np.float32)
         return rew, (idx + m - 1) % self.capacity, m
-
-    def n_step_path(self, idx: np.ndarray, m: np.ndarray, n: int, gamma: float) -> dict[str, np.ndarray]:
-        """The inner steps k = 1 .. n-1 of windows starting at idx [B] of lengths m [B] (``n_step_window``):
-        mid_obs [B, n-1, S] = s_{idx+k}, mid_act [B, n-1, A] = a_{idx+k}, mid_discount [B, n-1] = gamma^k for
-        k < m and 0 past the window's end (where the ring holds other steps: finite, weighted 0)."""
-        k = np.arange(1, n)
-        ring = (idx[:, None] + k) % self.capacity  # [B, n-1]; for k < m: the same episode, in time order
-        return {"mid_obs": self.obs[ring], "mid_act": self.act[ring],
-                "mid_discount": np.where(k < m[:, None], gamma ** k, 0.0).astype(np.float32)}
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to n distinct stored states, for the policy's bounded replay-state sample."""

@@ -1,10 +1,10 @@
 """Neural discrete soft Q-learning (DQN-style): replay, target network, soft value targets.
 
 For mazes too large to tabulate: Q(s, .) = MLP(row, col of the cell) (``CoordQPolicy``).
-One update on a replay minibatch (DESIGN §2, sums instead of integrals):
+One update on a replay minibatch (docs/design.md, sums instead of integrals):
 
   y = r + gamma * (1 - terminated) * V_target(s'),  V_target(s') = alpha logsumexp_a Q_target(s', a) / alpha
-  loss = 0.5 * (Q(s, a) - y)^2      (mean over the batch)
+  loss = 0.5 * (Q(s, a) - y)^2      (mean over the batch; gradient norm clipped at ``GRAD_CLIP``)
 
 with Q_target a hard copy every ``target_update_interval`` updates (or Polyak with
 ``target_tau`` < 1). Acting samples pi = softmax(Q(s, .) / alpha). Runs in the generic
@@ -24,6 +24,12 @@ from composable_sql.networks import soft_update
 from composable_sql.seeding import seeded
 from composable_sql.soft_value import soft_bellman_target, soft_value_discrete
 
+FOURIER = 4
+"""The Q-network's input: (row, col) and their sin/cos at frequencies 1..4 (``CoordQPolicy``, sharper value edges
+along walls)."""
+GRAD_CLIP = 10.0
+"""The gradient norm of each Q step is clipped to this."""
+
 
 @dataclass
 class SoftDQNConfig:
@@ -34,9 +40,7 @@ class SoftDQNConfig:
     gamma: float = 0.99
     """Discount factor."""
     hidden: tuple[int, ...] = (128, 128)
-    """Hidden layer sizes of the Q network (ReLU MLP on the cell's coordinates)."""
-    fourier: int = 4
-    """sin/cos features of the coordinates at frequencies 1..fourier (0: raw coordinates only)."""
+    """Hidden layer sizes of the Q network (ReLU MLP on the cell's coordinates and their sin/cos features)."""
     lr: float = 1e-3
     """Adam learning rate."""
     batch_size: int = 64
@@ -47,8 +51,6 @@ class SoftDQNConfig:
     """Gradient steps between target-network updates."""
     target_tau: float = 1.0
     """Target update: 1.0 = hard copy; < 1 = Polyak averaging with this rate."""
-    grad_clip: float = 10.0
-    """Clip the gradient norm to this value (0 = no clipping)."""
 
 
 class SoftDQNLearner:
@@ -62,7 +64,7 @@ class SoftDQNLearner:
         self.device = torch.device(device)
         with seeded(seed):  # parameter initialisation; the caller's global RNG is left alone
             self.policy = CoordQPolicy(
-                n_states, n_actions, height, width, cfg.hidden, cfg.alpha, cfg.gamma, cfg.fourier
+                n_states, n_actions, height, width, cfg.hidden, cfg.alpha, cfg.gamma, FOURIER
             )
         self.policy.to(self.device)
         self.q_target = copy.deepcopy(self.policy.net).requires_grad_(False)
@@ -92,8 +94,7 @@ class SoftDQNLearner:
         loss, q = self.q_loss(batch)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        if self.cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.policy.net.parameters(), self.cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.policy.net.parameters(), GRAD_CLIP)
         self.opt.step()
         self.updates += 1
         if self.updates % self.cfg.target_update_interval == 0:

@@ -1,4 +1,4 @@
-"""Exact tabular solvers for maximum-entropy MDPs (DESIGN §2), in numpy float64.
+"""Exact tabular solvers for maximum-entropy MDPs (docs/design.md), in numpy float64.
 
 Everything here is the ground truth the learners and the bounds are checked
 against: no environment, no sampling, vectorised over states and actions.
@@ -190,7 +190,7 @@ def soft_value_iteration(
 ) -> SoftSolution:
     """Optimal soft Q by value iteration on the soft Bellman equation.
 
-    Q = R + gamma * P @ V,  V(s) = alpha * logsumexp_a(Q(s, a) / alpha)   (DESIGN §2)
+    Q = R + gamma * P @ V,  V(s) = alpha * logsumexp_a(Q(s, a) / alpha)   (docs/design.md)
 
     alpha == 0 is the hard Bellman optimality equation (V = max_a Q); small alpha
     approaches it (|Q*_alpha - Q*_0| <= gamma * alpha * log A / (1 - gamma)).

@@ -1,4 +1,4 @@
-"""RBF kernel with the median bandwidth heuristic and the SVGD direction (DESIGN §2).
+"""RBF kernel with the median bandwidth heuristic and the SVGD direction (docs/design.md).
 
 Shapes: B states, Kf fixed particles, Ku updated particles, D action dims.
 """
@@ -80,7 +80,7 @@ def amortized_svgd_loss(
     update_ratio: float = 0.5,
     h_floor: float = 1e-3,
 ) -> tuple[Tensor, Tensor]:
-    """The sampler's amortized SVGD step, as a loss (DESIGN §2).
+    """The sampler's amortized SVGD step, as a loss (docs/design.md).
 
     sample maps noise [B, k, D] to particles f_phi(xi; s) [B, k, D]; xi: [B, K, D].
     log_p maps fixed particles [B, Kf, D] to log p [B, Kf] (unnormalised, e.g. Q/alpha).

@@ -4,7 +4,7 @@ Both apply the sample-based Bellman backup to the visited pair after every step,
 
   Q(s, a) <- Q(s, a) + lr_n * (y - Q(s, a)),   y = r + gamma * (1 - terminated) * V(s')
 
-with V(s') = alpha * logsumexp_a' Q(s', a') / alpha (soft, DESIGN §2) or max_a' Q(s', a')
+with V(s') = alpha * logsumexp_a' Q(s', a') / alpha (soft, docs/design.md) or max_a' Q(s', a')
 (hard, alpha = 0), and lr_n = lr / n(s, a)^lr_power after the n-th visit (lr_power in
 (0.5, 1] gives the Robbins-Monro conditions; 0 is a constant step). Soft Q-learning
 acts by sampling pi = softmax(Q(s, .) / alpha); hard Q-learning acts epsilon-greedily

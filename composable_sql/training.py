@@ -8,7 +8,9 @@ re-simulated from its reset seed and the actions taken so far.
 
 from __future__ import annotations
 
+import glob
 import json
+import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -19,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from composable_sql.atomic import fsync_folder, is_leftover, temp_suffix
+from composable_sql.config_docs import check_removed_fields
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.evaluation import rollout, summarize
 from composable_sql.replay import ReplayBuffer
@@ -131,7 +135,7 @@ def train(
 
     recent = deque(result.episodes[-20:], maxlen=20)
     start = time.perf_counter() - wall_offset
-    rate_t0, rate_clock = t, time.perf_counter()
+    rate_t0, rate_clock, rate_eval = t, time.perf_counter(), eval_time  # the rate window: training time only
     n_updates = rate_u0 = 0  # gradient steps, for the progress bar's updates/s
     while t < cfg.steps:
         # 1. act: uniform random during warm-up, then the learner's policy
@@ -167,8 +171,7 @@ def train(
         # 3. learn: one (or updates_per_step) gradient step(s) per env step
         if len(replay) >= cfg.learning_starts:
             for _ in range(cfg.updates_per_step):
-                n, path = int(getattr(learner, "n_step", 1)), bool(getattr(learner, "wants_path", False))
-                learner.update(replay.sample(batch_size, rng, device, n, gamma, path=path))
+                learner.update(replay.sample(batch_size, rng, device, int(getattr(learner, "n_step", 1)), gamma))
                 n_updates += 1
         # 4. evaluate on a separate env with its own seeds
         if (cfg.eval_every and t % cfg.eval_every == 0) or t == cfg.steps:
@@ -195,9 +198,9 @@ def train(
             _save_checkpoint(checkpoint, learner, replay, rng, loop, ep_actions, act_dim, meta)
         if progress is not None and (t % 50 == 0 or t == cfg.steps):
             now = time.perf_counter()
-            dt = max(now - rate_clock, 1e-9)
+            dt = max(now - rate_clock - (eval_time - rate_eval), 1e-9)  # an evaluation's time is not training's
             sps, ups = (t - rate_t0) / dt, (n_updates - rate_u0) / dt
-            rate_t0, rate_u0, rate_clock = t, n_updates, now
+            rate_t0, rate_u0, rate_clock, rate_eval = t, n_updates, now, eval_time
             progress(t, _stats(recent, result.curve, sps, ups))
     result.steps, result.wall_s = t, time.perf_counter() - start
     result.final = result.curve[-1] if result.curve else {}
@@ -231,15 +234,36 @@ def _save_checkpoint(path, learner, replay, rng, loop, ep_actions, act_dim, meta
         "loop": json.dumps(loop, default=float),
         "ep_actions": torch.from_numpy(np.ascontiguousarray(acts)),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    # as crash-safe as a registry save (composable_sql.atomic): a temp file of this write only, fsynced, renamed
+    # over the previous checkpoint, the folder fsynced; a kill at any point leaves the previous checkpoint whole
+    prefix = checkpoint_temp_prefix(path)
+    for p in path.parent.glob(f"{glob.escape(prefix)}*"):  # what killed writes of this checkpoint left
+        if p.is_file() and is_leftover(p, prefix):
+            p.unlink(missing_ok=True)
+    tmp = path.with_name(prefix + temp_suffix())
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        fsync_folder(path.parent)
+    except (OSError, RuntimeError) as e:  # torch's writer reports a failed write (a full disk) as a RuntimeError
+        raise CsqlError(f"could not write the checkpoint {path} ({type(e).__name__}: {one_line(e)}); "
+                        "the previous checkpoint, if any, is unchanged") from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-ADDED_CONFIG_FIELDS = {"n_step_correction": "none", "alpha_anneal_start": 0, "alpha_target_spread": 0.0,
-                       "alpha_lr": 3e-4, "reward_center": 0.0, "flat_weight": 0.0, "flat_actions": 16}
+def checkpoint_temp_prefix(path: Path) -> str:
+    """The name prefix of ``path``'s temp files: ``.<name>.tmp-`` (then ``<pid>-<hex>-<host>``)."""
+    return f".{path.name}.tmp-"
+
+
+ADDED_CONFIG_FIELDS = {"reward_center": 0.0}
 """Learner config fields added after checkpoints were first written, with the value an older run behaved as:
-a checkpoint without the field resumes a run that has it at this value (and is refused at any other)."""
+a checkpoint without the field resumes a run that has it at this value (and is refused at any other). Fields
+removed since are ``config_docs.REMOVED_FIELDS``."""
 
 
 def first_difference(a, b, prefix: str = "") -> tuple[str, object, object] | None:
@@ -282,6 +306,8 @@ def _load_checkpoint(path, meta, mmap: bool = False) -> dict:
             raise _damaged(path, e) from None
         want = json.loads(json.dumps(meta, default=str, sort_keys=True))
         if isinstance(saved.get("config"), dict) and isinstance(want.get("config"), dict):
+            # a removed field at the value runs now behave as is dropped, at another value refused
+            saved["config"] = check_removed_fields(str(saved.get("algo")), saved["config"], "checkpoint")
             # written before a config field existed: that run behaved as the field's original value
             added = {k: v for k, v in ADDED_CONFIG_FIELDS.items() if k in want["config"]}
             saved["config"] = {**added, **saved["config"]}

@@ -2,17 +2,25 @@
 
 A combined task steps one env per constituent in lockstep with the same actions (they must
 share dynamics: equal spaces, and equal observations after every reset and step, checked).
-Its reward is the composition's r_C = sum_i w_i r_i with w_i = 1/n (the paper's mean; DESIGN §2),
+Its reward is the composition's r_C = sum_i w_i r_i with w_i = 1/n (the paper's mean; docs/design.md),
 where r_i is the sum of the terms the constituent declares in ``info['reward_terms']`` (checked
 against its reward, so an undeclared term is an error, not a silent mismatch). It ends when
 any constituent ends; ``info['success']`` is the conjunction of the constituents' successes.
 ``info['reward_terms']`` lists every weighted term as ``task/term``; ``info['parts']`` holds
 each constituent's own info.
+
+It behaves as one gymnasium env: ``reset(seed=s)`` resets every constituent with ``s``; an unseeded
+``reset()`` draws one seed from the combined env's own ``np_random`` and resets every constituent
+with it (so their starts agree, and ``reset(seed=s)`` then ``reset()`` repeats). A pickled combined
+env is rebuilt by name in the process that unpickles it (the constituents, such as MuJoCo scenes, need
+not pickle): a fresh env with the same random state, to be reset before it is stepped.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +30,8 @@ from composable_sql.spaces import space_to_json
 from composable_sql.tasks.registry import TaskSpec
 
 SEPARATOR = "+"
+SEED_BOUND = 2**31 - 1
+"""Seeds drawn for the constituents' resets lie in [0, SEED_BOUND)."""
 
 
 class CombinedEnv(gym.Env):
@@ -29,8 +39,9 @@ class CombinedEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, specs: Sequence[TaskSpec], weights: Sequence[float] | None = None, **kwargs):
+    def __init__(self, specs: Sequence[TaskSpec], weights: Sequence[float] | None = None, **kwargs: Any):
         self.names = [s.name for s in specs]
+        self._kwargs = dict(kwargs)
         self.envs = [s.factory(**kwargs) for s in specs]
         n = len(self.envs)
         self.weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, np.float64)
@@ -55,6 +66,8 @@ class CombinedEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        if seed is None:  # one start for all: each constituent's own unseeded reset would draw its own
+            seed = int(self.np_random.integers(SEED_BOUND))
         outs = [env.reset(seed=seed, options=options) for env in self.envs]
         obs = self._same([o for o, _ in outs], "reset")
         return obs, {**outs[0][1], "parts": dict(zip(self.names, [i for _, i in outs], strict=True))}
@@ -79,6 +92,22 @@ class CombinedEnv(gym.Env):
         truncated = any(bool(o[3]) for o in outs)
         return obs, total, terminated, truncated, info
 
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def __reduce__(self):
+        """Pickled by name (see the module docstring): rebuilt with :func:`rebuild`, its ``np_random`` state kept."""
+        rng = None if self._np_random is None else self._np_random.bit_generator.state
+        return rebuild, (list(self.names), self.weights.tolist(), self._kwargs, rng)
+
+    def __deepcopy__(self, memo: dict) -> CombinedEnv:
+        """A full copy, episode state included (not :meth:`__reduce__`'s fresh env): the constituents deep-copied."""
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))
+        return new
+
     def mujoco_model_data(self):
         """The first constituent's (MjModel, MjData) for recordings; None when it has no MuJoCo scene."""
         base = getattr(self.envs[0], "unwrapped", self.envs[0])
@@ -93,6 +122,19 @@ class CombinedEnv(gym.Env):
             for k, v in (got if isinstance(got, dict) else {}).items():
                 out.setdefault(k, v)
         return out
+
+
+def rebuild(names: list[str], weights: list[float], kwargs: dict, rng_state: dict | None) -> CombinedEnv:
+    """The combined env of ``names`` built anew (unpickling): the constituents made by name, the random state
+    restored."""
+    from composable_sql.tasks import get_task  # registers every task in a fresh process
+
+    env = CombinedEnv([get_task(p) for p in names], weights, **kwargs)
+    if rng_state is not None:
+        rng = np.random.Generator(getattr(np.random, rng_state["bit_generator"])())
+        rng.bit_generator.state = rng_state
+        env._np_random = rng
+    return env
 
 
 def split_name(name: str) -> list[str]:

@@ -342,7 +342,7 @@ class MazeEnv(gym.Env):
         (the expected reward). Entering G ends the episode; the solver's convention has no
         terminal flag (rows sum to 1), so G and every wall cell are absorbing self-loops with
         reward -alpha log A. Their soft value is then exactly 0, the value of an ended
-        episode: V = alpha log A + R + gamma V  =>  V = 0 (DESIGN §2). Pass the ``alpha``
+        episode: V = alpha log A + R + gamma V  =>  V = 0 (docs/design.md). Pass the ``alpha``
         you solve with (0 for the hard optimum). ``layout``: 'initial', 'change' or None
         (the one in force now).
         """

@@ -1,6 +1,6 @@
 """Meta-World pretraining / fine-tuning variants that share every Meta-World task's spaces.
 
-Both are the Sawyer reach scene (``SawyerReachEnvV3`` subclassed, as ECOSYSTEM.md describes:
+Both are the Sawyer reach scene (``SawyerReachEnvV3`` subclassed, with
 our own ``_random_reset_space`` / ``goal_space``, ``_partially_observable = False``,
 ``_set_task_called``, ``_freeze_rand_vec = False`` with ``seeded_rand_vec``), wrapped the way
 ``mw/<task>`` is (composable_sql.tasks.metaworld_tasks): the 39-d goal-observable float32

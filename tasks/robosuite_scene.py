@@ -59,7 +59,7 @@ def import_robosuite():
 
 
 def osc_position_config(robot: str = "Panda") -> dict:
-    """The composite controller config of OSC_POSITION deltas for one arm (ECOSYSTEM.md: the wrapping is needed)."""
+    """The composite controller config of OSC_POSITION deltas for one arm (the part config, wrapped)."""
     import_robosuite()
     from robosuite.controllers import load_part_controller_config
     from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config

@@ -1,7 +1,7 @@
 """The standard robosuite tasks by name: ``rs/<Env>`` (``rs/Lift``, ``rs/Stack``, ``rs/Door``, any robosuite env).
 
 Our own gymnasium wrapper (robosuite's GymWrapper reports the horizon as terminated, keeps
-float64 observations and ignores ``reset(seed=)``; see /work/shared/ECOSYSTEM.md): Panda arm(s)
+float64 observations and ignores ``reset(seed=)``): Panda arm(s)
 with the default gripper and OSC_POSITION deltas at 20 Hz (action: 3 per arm + the gripper, in
 [-1, 1]); the observation is every ``robot<i>_proprio-state`` followed by ``object-state``,
 concatenated as float32; robosuite's dense (``reward_shaping=True``) reward, declared as the one

@@ -171,17 +171,6 @@ def observation(eef: np.ndarray, vel: np.ndarray, cube: np.ndarray) -> np.ndarra
     return np.clip(obs, OBS_LOW, OBS_HIGH)
 
 
-def workspace_probe_states(obs, generator):
-    """Probe states for ``SQLConfig.flat_weight``: per row of ``obs`` [B, 12] (a torch tensor), the eef drawn
-    uniformly over the workspace box, at rest (velocity 0), with the row's cube: [eef, 0, cube, cube - eef]."""
-    import torch
-
-    low, high = (torch.as_tensor(v, dtype=obs.dtype, device=obs.device) for v in WORKSPACE)
-    eef = low + (high - low) * torch.rand(obs.shape[0], 3, generator=generator, device=obs.device)
-    cube = obs[:, 6:9]
-    return torch.cat([eef, torch.zeros_like(eef), cube, cube - eef], 1)
-
-
 def region_box(axis: int, target: float) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half sizes of a target slab, drawn over the workspace box."""
     low, high = WORKSPACE
@@ -330,25 +319,19 @@ DESCRIPTIONS = {
 }
 
 STATE_SAMPLE = 25_000
-"""States and transitions a family entry stores, so that ``csql compose --correct`` fits the divergence correction on
-(nearly) every transition the constituents saw: with the 15 000-step explore pre-fill avoid-obstacle's whole replay
-(10 000 + 15 000) and a random 25 000 of reach-left's 31 000 (measured on seeds 0 and 6 at the earlier 8000-step
-budget: corrected greedy success 0.56 / 0.30 on a 2000-row sample each, 0.90 / 0.82 on the whole replays; the
-ten-seed benchmark at the current budgets used this cut; docs/manipulation.md). The registry cuts a sample that
-would pass its size limit."""
+"""States and transitions a family entry stores, so that ``csql compose`` fits the divergence correction on (nearly)
+every transition the constituents saw (with the packaged 15 000-transition pre-fill: avoid-obstacle's whole replay,
+a random 25 000 of reach-left's 31 000). The registry cuts a sample that would pass its size limit."""
 DEFAULTS = dict(
-    horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics, probe_states=workspace_probe_states,
+    horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics,
     dynamics="robosuite Panda OSC_POSITION, table, cube, visual column",  # one scene for the whole family
     train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10,
                      "state_sample": STATE_SAMPLE},
 )
 DEFAULT_STEPS = {"reach": 8000, "avoid": 10_000, "push": 15_000, "explore": 15_000}
 TASK_STEPS = {"reach-left": 16_000}
-"""Suggested training steps (``TASK_STEPS`` overrides the kind's): reach-left 16 000 and avoid-obstacle 10 000, twice
-the earlier 8000 / 5000, at which their corrected greedy composition failed on seed 7 (0.06) and met the goal on
-ten seeds at these (README Results, ``compose_arm_x2_10``); reach-right / reach-forward keep 8000 (no column in their
-way; not retuned); push and explore not tuned."""
-
+"""Suggested training steps (``TASK_STEPS`` overrides the kind's); the arm composition's measured budgets and how they
+were found: docs/results/compose_arm.md."""
 
 def _factory(task: str) -> Callable[..., gym.Env]:
     return lambda **kw: ManipulationEnv(task=task, **kw)

@@ -43,9 +43,8 @@ def arm_registry(tmp_path_factory):
     """Two tiny trained entries (150 env steps each, one evaluation episode) in a fresh registry."""
     reg = tmp_path_factory.mktemp("arm-registry")
     for task in ("reach-left", "avoid-obstacle"):
-        prior = ["--set", "flat_weight=1"] if task == "avoid-obstacle" else []  # the flatness prior (README)
         res = runner.invoke(_app(), ["train", "--task", task, "--steps", "150", "--eval-episodes", "1",
-                                     "--registry", str(reg), "--quiet", *TINY, *prior])
+                                     "--registry", str(reg), "--quiet", *TINY])
         assert res.exit_code == 0, res.output
         assert "csql eval" in res.stdout
         assert f"watch:    csql rollout {reg / task / '1'} --task {task}" in res.stdout  # how to look at it
@@ -59,7 +58,6 @@ def test_train_saves_entries_with_the_task_card(arm_registry):
         assert card["task"] == task and card["kind"] == "trained" and card["train_steps"] == 150
         assert card["observation_space"]["shape"] == [12] and card["action_space"]["shape"] == [3]
         assert "collision_rate" in card["metrics"]
-        assert card["config"]["learner"]["flat_weight"] == (1.0 if task == "avoid-obstacle" else 0.0)
 
 
 def test_compose_then_rollout_on_the_combined_task_writes_a_readable_recording(arm_registry, tmp_path, strict_rerun):

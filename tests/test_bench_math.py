@@ -80,20 +80,6 @@ def test_finetune_bench_refuses_an_unknown_family_before_anything_runs(monkeypat
     assert list(tmp_path.iterdir()) == []
 
 
-def test_q_action_range_is_max_minus_min_over_the_action_grid_per_constituent():
-    import torch
-
-    from bench.compose_arm import GRID, q_action_range
-
-    def q_parts(obs, act):  # Q_1 = 2 a_x + s_0 (range 4 at every state), Q_2 = 0 (range 0)
-        q1 = 2.0 * act[..., 0] + obs[:, :1]
-        return torch.stack([q1, torch.zeros_like(q1)])
-
-    states = np.random.default_rng(0).normal(size=(300, 4)).astype(np.float32)
-    assert q_action_range(q_parts, states, chunk=64) == pytest.approx([4.0, 0.0])
-    assert GRID.shape == (27, 3) and set(np.unique(GRID)) == {-1.0, 0.0, 1.0}
-
-
 def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
     from bench.manipulation import SQL_VARIANTS
     from composable_sql.algos import prepare
@@ -101,9 +87,11 @@ def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
     _, _, cfg, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql-h256"])
     assert cfg.hidden == (256, 256) and cfg.batch_size == 256
     _, _, default, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql"])
-    assert default.hidden != cfg.hidden and not default.twin_q
-    _, _, twin, _, _ = prepare("mw/reach-v3", "sql", overrides=SQL_VARIANTS["sql-twin-sp"])
-    assert twin.twin_q and twin.value_proposal == "sampler" and twin.target_tau == 0.005  # task defaults kept
+    assert default.hidden != cfg.hidden
+    _, _, big, _, _ = prepare("mw/reach-v3", "sql", overrides=SQL_VARIANTS["sql-h256"])
+    assert big.hidden == (256, 256) and big.target_tau == 0.005  # task defaults kept
+    for sets in SQL_VARIANTS.values():  # every variant is a valid --set list (none names a removed option)
+        prepare("mw/reach-v3", "sql", overrides=sets)
 
 
 def test_manipulation_both_modes_and_greedy_add_their_evaluations_to_every_point(monkeypatch):
@@ -135,8 +123,8 @@ def test_manipulation_both_modes_and_greedy_add_their_evaluations_to_every_point
 def test_manipulation_variants_parse_and_bad_specs_are_refused():
     import bench.manipulation as bm
 
-    got = bm.parse_variants(["sql-a1:alpha=1.0", "sql-an: alpha=1.0; alpha_final=0.1 ;"])
-    assert got == {"sql-a1": ["alpha=1.0"], "sql-an": ["alpha=1.0", "alpha_final=0.1"]}
+    got = bm.parse_variants(["sql-a1:alpha=1.0", "sql-n3: alpha=1.0; n_step=3 ;"])
+    assert got == {"sql-a1": ["alpha=1.0"], "sql-n3": ["alpha=1.0", "n_step=3"]}
     for bad in ["sql-a1", "sql-a1:", "sql-a1:alpha", ":alpha=1", "sql:alpha=1", "a,b:alpha=1"]:
         with pytest.raises(ValueError, match="--variant"):
             bm.parse_variants([bad])
@@ -247,106 +235,23 @@ def test_finetune_bench_refuses_a_bad_set_before_any_run():
             check_sets([bad], ["reach-right"])
 
 
-def test_compose_arm_merge_recomputes_the_summary_over_all_seeds_and_refuses_repeats(monkeypatch, tmp_path):
-    import json
+def test_compose_arm_summary_is_over_seeds_with_scipys_bootstrap_and_iqm():
+    from scipy.stats import bootstrap, trim_mean
 
     import bench.compose_arm as ca
 
-    monkeypatch.setattr(ca, "RESULTS", tmp_path)
-    monkeypatch.setattr(ca, "write_json", lambda name, payload: (tmp_path / f"{name}.json").write_text(
-        json.dumps(payload)) and tmp_path / f"{name}.json")
-
-    def run(seeds: list[int], success: float, config: dict | None = None) -> dict:
-        ev = {"success_rate": success, "collision_rate": 0.0}
-        return {"command": "c", "machine": {}, "wall_s": 1.0, "config": config or {"avoid_set": ["flat_weight=1"]},
-                "seeds": [{"seed": s, "eval": {"composed [greedy]": ev}} for s in seeds]}
-
-    (tmp_path / "a.json").write_text(json.dumps(run([0, 1, 2], 1.0)))
-    (tmp_path / "b.json").write_text(json.dumps(run([3], 0.6)))
-    ca.merge(["a", "b"], "m")
-    out = json.loads((tmp_path / "m.json").read_text())
-    got = out["summary"]["composed [greedy]"]
-    assert got["per_seed_success"] == [1.0, 1.0, 1.0, 0.6] and got["success_rate"] == pytest.approx(0.9)
-    assert out["summary"]["goal_met"] == {"composed [greedy]": True} and out["wall_s"] == 2.0
-    assert (tmp_path / "m.png").stat().st_size > 0  # the per-seed figure (a merged JSON keeps no paths)
-    with pytest.raises(SystemExit, match="seeds repeat"):
-        ca.merge(["a", "a"], "m2")
-    with pytest.raises(SystemExit, match="--merge: no bench/results/zz.json"):
-        ca.merge(["a", "zz"], "m2")
-    (tmp_path / "c.json").write_text(json.dumps(run([5], 1.0, {"avoid_set": []})))
-    with pytest.raises(SystemExit, match="differ in"):
-        ca.merge(["a", "c"], "m2")
-    assert not (tmp_path / "m2.json").exists()
-    # a run from before --avoid-set / --policies existed ran with their defaults: it merges with one that names them
-    (tmp_path / "old.json").write_text(json.dumps(run([6], 1.0, {"episodes": 50})))
-    (tmp_path / "new.json").write_text(json.dumps(run([7], 0.0, {"episodes": 50, "avoid_set": [],
-                                                                 "policies": ",".join(ca.POLICIES)})))
-    ca.merge(["old", "new"], "m3")
-    assert json.loads((tmp_path / "m3.json").read_text())["summary"]["composed [greedy]"]["success_rate"] == 0.5
-    # runs that evaluated different --policies: the summary covers the evaluations they share
-    wide = run([8], 0.8, {"episodes": 50, "avoid_set": [], "policies": "composed,composed + correction"})
-    wide["seeds"][0]["eval"]["composed + correction [greedy]"] = {"success_rate": 1.0, "collision_rate": 0.0}
-    (tmp_path / "wide.json").write_text(json.dumps(wide))
-    (tmp_path / "narrow.json").write_text(json.dumps(run([9], 0.4, {"episodes": 50, "avoid_set": [],
-                                                                    "policies": "composed"})))
-    ca.merge(["wide", "narrow"], "m4")
-    out = json.loads((tmp_path / "m4.json").read_text())
-    assert set(out["summary"]) == {"composed [greedy]", "goal_met"} and out["config"]["policies"] == "composed"
-    assert out["summary"]["composed [greedy]"]["success_rate"] == pytest.approx(0.6)
-    assert (tmp_path / "m4.png").stat().st_size > 0  # plotted from the evaluations both have
-    (tmp_path / "other.json").write_text(json.dumps(run([10], 0.4, {"episodes": 50, "avoid_set": [],
-                                                                    "policies": "reach-left alone"})))
-    with pytest.raises(SystemExit, match="no policy in common"):
-        ca.merge(["narrow", "other"], "m5")
-
-
-
-def test_compose_arm_evaluates_the_scratch_policy_not_its_training_output():
-    """The scratch policy was once handed to the evaluation as the training output and failed only after an hour."""
-    from types import SimpleNamespace
-
-    import bench.compose_arm as ca
-
-    out = SimpleNamespace(policy="scratch-policy", replay_states=None)
-    built = ca.built_policies(["reach", "avoid"], "mean", "sum", "corrected", {ca.COMBINED: out})
-    assert list(built) == list(ca.POLICIES) and built["scratch on combined"] == "scratch-policy"
-    assert built["reach-left alone"] == "reach" and built["composed + correction"] == "corrected"
-    assert ca.built_policies(["reach", "avoid"], "mean", "sum", "corrected", {})["scratch on combined"] is None
-
-
-def test_compose_arm_cache_gives_back_the_stored_run_and_refuses_another_runs_folder(tmp_path):
-    """``--cache``: a run stored under its settings loads back whole (weights, states, transitions); a folder that
-    holds a run with other settings is refused in one line, not silently reused."""
-    from types import SimpleNamespace
-
-    import torch
-
-    import bench.compose_arm as ca
-    from composable_sql.policy import EnergyPolicy
-    from composable_sql.policy_io import read_card
-
-    torch.manual_seed(0)
-    policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
-    states = np.arange(12, dtype=np.float32).reshape(6, 2)
-    trans = {"obs": states, "act": states[:, ::-1].copy(), "next_obs": states + 1, "terminated": np.zeros(6)}
-    key = {"task": "reach-left", "steps": 100, "seed": 3, "sets": [], "prefill": "explore"}
-    folder = tmp_path / "seed3" / "reach-left"
-    assert ca._cached_run(folder, key) == (None, None)
-    ca._store_run(folder, key, SimpleNamespace(policy=policy, replay_states=states, replay_transitions=trans))
-    run, commit = ca._cached_run(folder, key)
-    assert commit == (read_card(folder)["code_version"]["git_commit"] or "an unknown commit")
-    for name, value in policy.state_dict().items():
-        assert torch.equal(run.policy.state_dict()[name], value)
-    np.testing.assert_array_equal(run.replay_states, states)
-    np.testing.assert_array_equal(run.replay_transitions["next_obs"], states + 1)
-    with pytest.raises(SystemExit, match="holds another run"):
-        ca._cached_run(folder, {**key, "steps": 200})
-    (folder / "weights.safetensors").write_bytes(b"damaged")  # a damaged folder: one line, the files left as they are
-    with pytest.raises(SystemExit, match="^--cache: "):
-        ca._cached_run(folder, key)
-    assert (folder / "weights.safetensors").read_bytes() == b"damaged"
-    # the bench names each run's folder by its settings, so runs with other budgets sit side by side
-    assert ca.cache_folder_name(key) == ca.cache_folder_name(dict(reversed(key.items())))
-    assert ca.cache_folder_name(key).startswith("reach-left-100-")
-    assert ca.cache_folder_name({**key, "steps": 200}) != ca.cache_folder_name(key)
-    assert ca.cache_folder_name({**key, "sets": ["alpha=0.3"]}) != ca.cache_folder_name(key)
+    rng = np.random.default_rng(3)
+    rates = rng.uniform(0.6, 1.0, size=7)
+    seeds = [{"seed": i, "wall_s": dict.fromkeys(ca.STEPS, 10.0),
+              "eval": {k: {"reached_without_collision_rate": float(r), "collision_rate": 0.0, "success_rate": 0.5,
+                           "greedy": 64 if k == "eval" else 0, "episodes": 100} for k in ("eval", "eval sampled")}}
+             for i, r in enumerate(rates)]
+    out = ca.summarize(seeds)["eval"]
+    got = out["reached_without_collision_rate"]
+    assert got["mean"] == pytest.approx(rates.mean()) and got["iqm"] == pytest.approx(trim_mean(rates, 0.25))
+    ref = bootstrap((rates,), np.mean, method="percentile", n_resamples=10_000, random_state=np.random.default_rng(9))
+    assert got["ci95"][0] == pytest.approx(ref.confidence_interval.low, abs=0.01)
+    assert got["ci95"][1] == pytest.approx(ref.confidence_interval.high, abs=0.01)
+    assert out["seeds_below_0.90"] == int((rates < 0.9).sum()) and out["greedy"] == 64
+    assert out["goal_met"] == bool(rates.mean() >= 0.9)
+    assert ca.summarize(seeds)["wall_s_mean"]["four used-by commands"] == 40.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -19,7 +20,7 @@ from composable_sql.bounds import (
     renyi_multi_discrete,
     tabular_bounds,
 )
-from composable_sql.soft_vi import energy_policy, policy_evaluation
+from composable_sql.soft_vi import energy_policy
 
 
 def random_composition(seed: int, n_states: int, n_actions: int, n_parts: int, reward_scale: float):
@@ -117,6 +118,110 @@ def test_composition_gap_is_below_the_lemma1_step(seed: int, n: int, alpha: floa
         np.testing.assert_allclose(gap, 0.5 * alpha * renyi_half_discrete(qs[0], qs[1], alpha), rtol=1e-7, atol=1e-12)
 
 
+# ----------------------------------------------------------------------------- independent oracles
+# Written here from the definitions, with numpy only: no call into composable_sql.bounds or soft_vi.
+
+
+def soft_values(q: np.ndarray, alpha: float) -> np.ndarray:
+    """V(s) = alpha log sum_a exp(Q(s, a) / alpha), or max_a Q at alpha = 0; [S, A] -> [S]."""
+    if alpha == 0:
+        return q.max(axis=1)
+    top = q.max(axis=1)
+    return top + alpha * np.log(np.exp((q - top[:, None]) / alpha).sum(axis=1))
+
+
+def soft_return_by_solve(P: np.ndarray, r: np.ndarray, pi: np.ndarray, gamma: float, alpha: float) -> np.ndarray:
+    """Q^pi with the alpha-entropy bonus, by one dense solve: (I - gamma P_pi) V = r_pi, Q = r + gamma P V."""
+    n = P.shape[0]
+    plogp = np.where(pi > 0, pi * np.log(np.where(pi > 0, pi, 1.0)), 0.0)
+    r_pi = (pi * r).sum(axis=1) - alpha * plogp.sum(axis=1)
+    p_pi = (pi[:, :, None] * P).sum(axis=1)  # [S, S]
+    v = np.linalg.solve(np.eye(n) - gamma * p_pi, r_pi)
+    return r + gamma * P @ v
+
+
+def lemma1_fixed_point_by_enumeration(P: np.ndarray, step: np.ndarray, gamma: float, best=np.max) -> np.ndarray:
+    """C = gamma P (step + best_a C) (best = max: Lemma 1's C; min: the floor L) by linear solves alone.
+
+    With m(s) = best_a C(s, a): for each deterministic policy a(s), m_a = (I - gamma P_a)^-1 gamma P_a step solves
+    the linear equation; the optimum over policies is attained at every state at once, so m = best_a m_a
+    elementwise, and C = gamma P (step + m). Every one of the A^S policies is solved (small MDPs only).
+    """
+    n, n_actions, _ = P.shape
+    rows = np.arange(n)
+    ms = []
+    for acts in itertools.product(range(n_actions), repeat=n):
+        p_a = P[rows, list(acts)]  # [S, S]
+        ms.append(np.linalg.solve(np.eye(n) - gamma * p_a, gamma * p_a @ step))
+    m = best(np.stack(ms), axis=0)
+    return gamma * P @ (step + m)
+
+
+def theorem1_fixed_point_by_solve(P: np.ndarray, c: np.ndarray, pi: np.ndarray, gamma: float) -> np.ndarray:
+    """D = gamma P E_pi[C + D], linear: with u(s) = sum_a pi (C + D), (I - gamma P_pi) u = sum_a pi C; D = gamma P u."""
+    n = P.shape[0]
+    p_pi = (pi[:, :, None] * P).sum(axis=1)
+    u = np.linalg.solve(np.eye(n) - gamma * p_pi, (pi * c).sum(axis=1))
+    return gamma * P @ u
+
+
+small_compositions = st.tuples(
+    st.integers(0, 2**31 - 1),  # seed
+    st.integers(1, 4),  # S: A^S deterministic policies are enumerated
+    st.integers(2, 3),  # A
+    st.integers(2, 3),  # n constituents
+    st.sampled_from([0.1, 1.0, 5.0]),  # reward scale
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(small_compositions, alphas, gammas, st.sampled_from(["mean", "simplex", "sum>=1"]))
+def test_every_tabular_quantity_matches_an_independent_oracle(args, alpha: float, gamma: float, kind: str) -> None:
+    """Q*_i and Q*_C solve their soft Bellman equations; g and the Lemma-1 step follow their formulas; the C and L
+    fixed points equal the best linear solve over all deterministic policies; D and Q^{pi_Sigma} equal dense
+    linear solves; pi_Sigma is the Boltzmann policy of Q_Sigma."""
+    P, rewards = random_composition(*args)
+    w = weights_for(kind, len(rewards), args[0])
+    b = tabular_bounds(P, rewards, w, alpha, gamma)
+    eps = slack(b)
+    r_c = sum(wi * r for wi, r in zip(w, rewards, strict=True))
+    for q, r in [*zip(b.q_constituents, rewards, strict=True), (b.q_star, r_c)]:
+        np.testing.assert_allclose(q, r + gamma * P @ soft_values(q, alpha), atol=eps)  # the Bellman residual
+    q_sigma = sum(wi * q for wi, q in zip(w, b.q_constituents, strict=True))
+    np.testing.assert_allclose(b.q_sigma, q_sigma, atol=eps)
+    values = [soft_values(q, alpha) for q in b.q_constituents]
+    gap = sum(wi * v for wi, v in zip(w, values, strict=True)) - soft_values(q_sigma, alpha)
+    np.testing.assert_allclose(b.gap_step, gap, atol=eps)
+    n, total = len(w), float(np.sum(w))
+    alpha_dn = sum(values) - n * soft_values(sum(b.q_constituents) / n, alpha)  # alpha * D_n, reward units
+    step = max(total, 1.0) * alpha_dn + max(total - 1.0, 0.0) * alpha * math.log(P.shape[1])
+    np.testing.assert_allclose(b.lemma1_step, step, atol=eps)
+    np.testing.assert_allclose(b.c_lemma1, lemma1_fixed_point_by_enumeration(P, step, gamma), atol=eps)
+    np.testing.assert_allclose(b.c_gap, lemma1_fixed_point_by_enumeration(P, gap, gamma), atol=eps)
+    np.testing.assert_allclose(b.gap_floor, lemma1_fixed_point_by_enumeration(P, gap, gamma, np.min), atol=eps)
+    if alpha > 0:  # at alpha = 0 the greedy policy splits ties within the solver's tolerance
+        boltzmann = np.exp((q_sigma - soft_values(q_sigma, alpha)[:, None]) / alpha)
+        np.testing.assert_allclose(b.pi_sigma, boltzmann / boltzmann.sum(axis=1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(b.d_theorem1, theorem1_fixed_point_by_solve(P, b.c_lemma1, b.pi_sigma, gamma),
+                               atol=eps)
+    np.testing.assert_allclose(b.d_gap, theorem1_fixed_point_by_solve(P, b.c_gap, b.pi_sigma, gamma), atol=eps)
+    np.testing.assert_allclose(b.q_pi_sigma, soft_return_by_solve(P, r_c, b.pi_sigma, gamma, alpha), atol=eps)
+
+
+def test_the_oracles_on_a_two_state_chain_worked_by_hand() -> None:
+    """s0 -a0-> s1, s0 -a1-> s0, s1 -> s1 (both actions); step = (0, 1), gamma = 1/2.
+    m(s1) = gamma (1 + m(s1)) = 1, so C(s1, .) = 1; a0 at s0: gamma (step(s1) + m(s1)) = 1; a1 at s0:
+    gamma (0 + m(s0)); m(s0) = max(1, m(s0) / 2) = 1, so C(s0) = (1, 1/2). The floor takes a1 at s0: L(s0, a1) = 0."""
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 1] = P[0, 1, 0] = P[1, 0, 1] = P[1, 1, 1] = 1.0
+    step = np.array([0.0, 1.0])
+    np.testing.assert_allclose(lemma1_fixed_point_by_enumeration(P, step, 0.5), [[1.0, 0.5], [1.0, 1.0]])
+    np.testing.assert_allclose(lemma1_fixed_point_by_enumeration(P, step, 0.5, np.min), [[1.0, 0.0], [1.0, 1.0]])
+    pi = np.array([[0.0, 1.0], [0.5, 0.5]])  # stays at s0 forever: D(s0, a1) = sum_t gamma^t * gamma * C(s0, a1)
+    c = np.array([[1.0, 0.5], [1.0, 1.0]])
+    np.testing.assert_allclose(theorem1_fixed_point_by_solve(P, c, pi, 0.5)[0, 1], 0.5 * 0.5 / (1 - 0.5))
+
+
 # ----------------------------------------------------------------------------- Lemma 1, our gap bound, Theorem 1
 
 
@@ -146,7 +251,7 @@ def test_theorem1_bounds_the_soft_return_of_the_composed_policy(args, alpha: flo
     b = tabular_bounds(P, rewards, w, alpha, gamma)
     eps = slack(b)
     r_c = sum(wi * r for wi, r in zip(w, rewards, strict=True))
-    q_pi = policy_evaluation(P, r_c, b.pi_sigma, gamma, alpha=alpha)
+    q_pi = soft_return_by_solve(P, r_c, b.pi_sigma, gamma, alpha)  # independent of policy_evaluation
     np.testing.assert_allclose(b.q_pi_sigma, q_pi, atol=eps)
     assert np.all(b.suboptimality >= -eps)
     assert np.all(q_pi >= b.q_star - b.d_gap - eps)
@@ -199,7 +304,7 @@ def test_theorem1_does_not_cover_the_hard_return() -> None:
     b = tabular_bounds(P, rewards, None, 1.0, 0.5)
     np.testing.assert_allclose(b.d_theorem1, 0.0, atol=1e-12)
     np.testing.assert_allclose(b.q_pi_sigma, b.q_star, atol=1e-9)
-    hard = policy_evaluation(P, np.zeros((1, 2)), b.pi_sigma, 0.5, alpha=0.0)
+    hard = soft_return_by_solve(P, np.zeros((1, 2)), b.pi_sigma, 0.5, alpha=0.0)
     assert np.all(hard < b.q_star - b.d_theorem1 - 0.5)
 
 

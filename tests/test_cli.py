@@ -121,7 +121,7 @@ def test_help_works_for_every_command(cmd):
         (["train", "--set", "kernel_particles=1"], "config kernel_particles=1: must be >= 2"),
         (["train", "--set", "value_particles=0"], "config value_particles=0"),
         (["train", "--set", "target_update_interval=0"], "config target_update_interval=0"),
-        (["train", "--set", "value_proposal=foo"], "'uniform' or 'sampler'"),
+        (["train", "--set", "value_proposal=sampler"], "--set value_proposal: this option was removed"),
         (["train", "--set", "kernel_update_ratio=2"], "config kernel_update_ratio=2.0"),
         (["train", "--set", "hidden=-3"], "config hidden=(-3,)"),
         (["train", "--set", "alpha=inf"], "config alpha=inf: must be finite"),

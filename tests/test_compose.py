@@ -324,7 +324,9 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     assert res.exit_code == 0 and json.loads(res.stdout)["task"] == "point-reach-up", res.output
     for twice in (["point-reach-up", "point-reach-up@1"], ["point-reach-up", "point-reach-up"]):
         res = runner.invoke(_app(), ["compose", *twice, "--eval-episodes", "0"])
-        assert res.exit_code == 1 and f"{twice[0]} and {twice[1]} are the same policy" in res.output
+        assert res.exit_code == 1 and f"{twice[0]} and {twice[1]} are the same policy, given twice" in res.output
+    res = runner.invoke(_app(), ["compose", "point-reach-up", "point-reach-up", "--weights", "2,1"])
+    assert res.exit_code == 1 and "given twice; give it once" in res.stderr and "use --weights" not in res.stderr
     # a composed entry stores its parents' transitions, so composing it again fits C/D and the correction on all
     assert card["fit"]["transitions"] > 0
     res = runner.invoke(_app(), ["compose", "point-reach-left+point-reach-up", "point-reach-up", "--name", "lu-u",
@@ -364,7 +366,7 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     assert "lu-dc-sum" not in [e["name"] for e in Registry(root).list()]
     # a corrected composition composed again adds its Q_i only (flattening drops C): said on the card and printed
     res = runner.invoke(_app(), ["compose", "lu-dc", "point-reach-left", "--name", "dcnest", "--fit-steps", "5",
-                                 "--no-bounds", "--eval-episodes", "0"])
+                                 "--no-bounds", "--eval-episodes", "0", "--no-correct"])
     assert res.exit_code == 0 and "note" in res.output and "carried" in res.output, res.output  # a table row
     assert Registry(root).show("dcnest")["notes"] == [
         "lu-dc@1's divergence correction C is not carried over: this composition adds its Q_i only "
@@ -395,3 +397,24 @@ def test_cli_compose_end_to_end_on_tiny_entries(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     card = Registry(root).show("from-pt")
     assert card["fit"]["states"] > 0 and card["bounds"]["available"]
+
+
+def test_two_composes_into_one_name_at_once_give_two_valid_versions(tmp_path):
+    """Two ``csql compose`` processes of the same parents into the same name, started together: the registry's lock
+    gives them versions 1 and 2, both whole (hashes verified), and no temp folder is left."""
+    root = tmp_path / "reg"
+    tiny = [f"--set={s}" for s in TINY_SQL]
+    for task in ("point-reach-left", "point-reach-up"):
+        res = runner.invoke(_app(), ["train", "--task", task, "--steps", "120", "--eval-every", "0", "--quiet",
+                                     "--registry", str(root), *tiny])
+        assert res.exit_code == 0, res.output
+    cmd = [sys.executable, "-m", "composable_sql.cli.main", "compose", "point-reach-left", "point-reach-up",
+           "--registry", str(root), "--name", "both", "--fit-steps", "3", "--no-bounds", "--eval-episodes", "0",
+           "--correction-iterations", "1", "--threads", "1"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    reg = Registry(root)
+    assert reg.versions("both") == [1, 2]
+    assert all(ok for _, ok, _ in reg.verify("both"))
+    assert not [p for p in (root / "both").iterdir() if p.name.startswith(".tmp")]

@@ -62,7 +62,7 @@ def reg(tmp_path_factory) -> Path:
     res = _invoke(["train", "--task", "point-reach-left", "--algo", "ddpg", "--name", "left-ddpg", *common, *ddpg])
     assert res.exit_code == 0, res.output
     res = _invoke(["compose", "point-reach-left", "point-reach-up", "--fit-steps", "20", "--no-bounds",
-                   "--eval-episodes", "0", "--registry", str(root)])
+                   "--no-correct", "--eval-episodes", "0", "--registry", str(root)])  # a corrected one cannot be merged
     assert res.exit_code == 0, res.output
     return root
 
@@ -176,33 +176,6 @@ def test_alpha_follows_the_log_linear_schedule_in_every_part_of_the_update(reg):
     assert want[3] == pytest.approx(np.exp(np.log(a0) + 0.5 * (np.log(a1) - np.log(a0))))
 
 
-def test_a_tasks_from_scratch_alpha_anneal_is_cleared_and_only_the_finetune_schedule_runs(reg, monkeypatch):
-    import dataclasses
-
-    import composable_sql.tasks as tasks_mod
-
-    real = tasks_mod.get_task
-    annealed = {"alpha_final": 0.001, "alpha_anneal_steps": 50, "alpha_anneal_start": 3}
-
-    def with_anneal(name):  # the target task as if it shipped a from-scratch anneal
-        spec = real(name)
-        if name != "point-reach-up":
-            return spec
-        return dataclasses.replace(spec, learner_overrides={**spec.learner_overrides, **annealed})
-
-    monkeypatch.setattr(tasks_mod, "get_task", with_anneal)
-    a0, a1, k = 0.5, 0.05, 4
-    plan = plan_finetune("point-reach-left", "point-reach-up", steps=300, alpha_start=a0, alpha_final=a1,
-                         anneal_steps=k, overrides=TINY_SQL[1:], registry=reg)
-    assert (plan.cfg.alpha, plan.cfg.alpha_final, plan.cfg.alpha_anneal_steps, plan.cfg.alpha_anneal_start) == \
-        (a0, 0.0, 0, 0)
-    learner = build_learner(plan)
-    schedule = LogLinearAlpha(a0, a1, k)
-    for t in range(k + 2):  # the task's held anneal would keep alpha at a0 for 3 updates
-        learner.update(_batch(seed=t))
-        assert learner.policy.alpha == pytest.approx(schedule(t + 1), rel=1e-12)
-
-
 def test_fine_tuning_noise_bank_shrinks_and_every_xi_comes_from_it(reg):
     plan = plan_finetune("point-reach-left", "point-reach-up", steps=300, anneal_steps=4, noise_samples=8,
                          noise_samples_final=2, overrides=TINY_SQL[1:], registry=reg)
@@ -216,12 +189,12 @@ def test_fine_tuning_noise_bank_shrinks_and_every_xi_comes_from_it(reg):
         return forward(obs, xi)
 
     learner.policy.sampler.forward = spy
-    sizes = bank_size_schedule(8, 2, 4)
+    sizes = [8, 6, 4, 3, 2, 2, 2]  # round(8 (2/8)^(t/4)), worked by hand: 8, 5.66, 4, 2.83, then 2 from t = 4
     for t in range(6):
         learner.update(_batch(seed=t))
-        assert learner.policy.noise_bank_size == sizes(t + 1)
+        assert learner.policy.noise_bank_size == sizes[t + 1]
         learner.act(np.zeros(2, np.float32))
-    assert seen and {m for m, _ in seen} == {sizes(t) for t in range(7)}
+    assert seen and {m for m, _ in seen} == set(sizes)
     for m, xi in seen:
         assert (xi[:, None, :] == bank[None, :m]).all(-1).any(1).all()
 
@@ -344,19 +317,17 @@ def _corrupt_entry(root: Path) -> str:
         (lambda r, t: "no-such-entry", "point-reach-up", [], "no entry named 'no-such-entry'"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "hidden=8,8"], "cannot be resized"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--alpha-final", "0"], "--alpha-final must be"),
+        (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha=0.5"],
+         "--set alpha: use --alpha-start / --alpha-final / --anneal-steps"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_final=0.5"],
-         "--set alpha_final: use --alpha-start / --alpha-final / --anneal-steps"),
-        (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_anneal_start=10"],
-         "--set alpha_anneal_start: use --alpha-start / --alpha-final / --anneal-steps"),
-        (lambda r, t: "point-reach-left", "point-reach-up", ["--set", "alpha_target_spread=0.1"],
-         "--set alpha_target_spread: use --alpha-start / --alpha-final / --anneal-steps"),
+         "--set alpha_final: this option was removed in issue 36"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--noise-samples", "4", "--noise-samples-final", "9"],
          "--noise-samples-final must be in [1, --noise-samples=4]"),
         (lambda r, t: "point-reach-left", "point-reach-up", ["--noise-samples", "1000000000000"],
          "--noise-samples must be between 1 and 1000000"),
     ],
-    ids=["other-spaces", "discrete-task", "corrupt-pt", "corrupt-entry", "unknown", "hidden", "alpha", "set-anneal",
-         "set-anneal-start", "set-spread", "bank", "huge-bank"],
+    ids=["other-spaces", "discrete-task", "corrupt-pt", "corrupt-entry", "unknown", "hidden", "alpha", "set-alpha",
+         "set-removed-anneal", "bank", "huge-bank"],
 )
 def test_cli_refuses_bad_inits_in_one_line_and_writes_nothing(reg, tmp_path, make_init, task, extra, message):
     init = make_init(reg, tmp_path)
@@ -398,6 +369,8 @@ def test_schedule_objects_are_the_plain_functions_and_the_card_records_them():
     want = [math.exp(math.log(0.1) + min(t / 10, 1.0) * (math.log(0.001) - math.log(0.1))) for t in (0, 5, 10, 99)]
     assert [s.alpha()(t) for t in (0, 5, 10, 99)] == pytest.approx(want, rel=1e-12)
     assert s.alpha()(5) == pytest.approx(0.01, rel=1e-12)  # half-way in log space
+    # round(32 (4/32)^(t/10)): 32, 25.99, 21.11, 17.15, 13.93, 11.31, 9.19, 7.46, 6.06, 4.92, then 4
+    assert [s.bank_size()(t) for t in range(12)] == [32, 26, 21, 17, 14, 11, 9, 7, 6, 5, 4, 4]
     assert [s.bank_size()(t) for t in range(12)] == [bank_size_schedule(32, 4, 10)(t) for t in range(12)]
     assert Schedule(0.1, 0.001, 10).bank_size() is None
     card = s.card()

@@ -17,6 +17,7 @@ from composable_sql.tasks.locomotion import (
     maze_layout,
     swimmer_metrics,
 )
+from tests.helpers import UNBOUNDED_WARNING
 
 TASKS = ["swimmer-finish", "ant-any", "ant-hallway", "ant-umaze"]
 
@@ -35,7 +36,9 @@ def trajectory(name: str, seed: int, n: int = 30) -> np.ndarray:
 @pytest.mark.parametrize("name", TASKS)
 def test_task_passes_check_env(name):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # unbounded Box warnings: MuJoCo states have no bounds
+        warnings.simplefilter("error")  # any other check_env warning fails the test
+        # unbounded Box warnings: MuJoCo states have no bounds
+        warnings.filterwarnings("ignore", message=UNBOUNDED_WARNING)
         check_env(make_env(name).unwrapped, skip_render_check=True)
 
 

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from composable_sql.cli.main import app
 from composable_sql.errors import CsqlError
 from composable_sql.tasks import get_task, make_env
+from tests.helpers import UNBOUNDED_WARNING
 
 ACTIONS = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
 
@@ -24,7 +25,9 @@ def trajectory(name: str, seed: int) -> np.ndarray:
 @pytest.mark.parametrize("name", ["mw/reach-v3", "mw/push-v3"])
 def test_metaworld_task_passes_check_env(name):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # unbounded Box warnings: the Sawyer state has no bounds
+        warnings.simplefilter("error")  # any other check_env warning fails the test
+        # unbounded Box warnings: the Sawyer state has no bounds
+        warnings.filterwarnings("ignore", message=UNBOUNDED_WARNING)
         check_env(make_env(name).unwrapped, skip_render_check=True)
 
 

@@ -17,6 +17,7 @@ from composable_sql.tasks.metaworld_variants import (
     explore_terms,
     outside_distance,
 )
+from tests.helpers import UNBOUNDED_WARNING
 
 TASKS = ["mw-explore", "mw-reach-left", "mw-reach-point-left", "mw-reach-point-right"]
 ACTIONS = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
@@ -31,7 +32,9 @@ def trajectory(name: str, seed: int) -> np.ndarray:
 @pytest.mark.parametrize("name", TASKS)
 def test_variant_passes_check_env(name):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # unbounded Box warnings: the Sawyer state has no bounds
+        warnings.simplefilter("error")  # any other check_env warning fails the test
+        # unbounded Box warnings: the Sawyer state has no bounds
+        warnings.filterwarnings("ignore", message=UNBOUNDED_WARNING)
         check_env(make_env(name).unwrapped, skip_render_check=True)
 
 

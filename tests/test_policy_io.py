@@ -160,3 +160,93 @@ def test_infinite_weights_are_refused_on_save_and_on_load_but_tabular_tables_may
     table[2, 1] = np.inf
     with pytest.raises(CsqlError, match=r"holds infinite weights \(q\)"):
         save_policy(tmp_path / "t2", TabularPolicy(3, 2, 0.5, 0.9, q=table), {"kind": "trained"})
+
+
+# -- cards written before options were removed (issue 36; config_docs.REMOVED_FIELDS) ----------------------------
+
+GOLDEN_ENTRY = __import__("pathlib").Path(__file__).parent / "golden" / "registry" / "golden-multigoal" / "1"
+OLD_SQL_LEARNER = {
+    "alpha": 0.5, "gamma": 0.95, "hidden": [16, 16], "value_proposal": "uniform", "bandwidth_floor": 0.001,
+    "squash_correction": True, "grad_clip": 0.0, "twin_q": False, "alpha_final": 0.0, "alpha_anneal_steps": 0,
+    "alpha_anneal_start": 0, "alpha_target_spread": 0.0, "alpha_lr": 0.0003, "n_step_correction": "none",
+    "flat_weight": 0.0, "flat_actions": 16,
+}
+"""A soft-Q card's learner config as csql wrote it before the removal: every removed field at its default."""
+
+
+def _old_card(algo: str = "sql", **learner) -> dict:
+    return {"kind": "trained", "algo": algo, "task": "x",
+            "config": {"learner": {**OLD_SQL_LEARNER, **learner}, "train": {"steps": 10, "seed": 0}}}
+
+
+def test_a_card_naming_removed_fields_at_their_defaults_loads_and_acts_as_saved(tmp_path):
+    pol = make_policy()
+    path = save_policy(tmp_path / "p", pol, _old_card())
+    loaded, card = load_policy(path)
+    assert card["config"]["learner"]["twin_q"] is False  # the card itself is read as written
+    obs = np.random.default_rng(1).normal(size=(4, 3)).astype(np.float32)
+    np.testing.assert_array_equal(pol.act(obs, torch.Generator().manual_seed(3)),
+                                  loaded.act(obs, torch.Generator().manual_seed(3)))
+    # the removed fields are the algo's: another algo's field of the same name is not checked
+    save_policy(tmp_path / "dqn", make_policy(), {**_old_card("soft-dqn"), "config": {"learner": {
+        "fourier": 4, "grad_clip": 10.0}}})
+    load_policy(tmp_path / "dqn")
+    save_policy(tmp_path / "ddpg", make_policy(), _old_card("ddpg", twin_q=True, grad_clip=5.0))
+    load_policy(tmp_path / "ddpg")
+
+
+@pytest.mark.parametrize("algo, field, value, shown", [
+    ("sql", "twin_q", True, "twin_q=True"),
+    ("sql", "value_proposal", "sampler", "value_proposal='sampler'"),
+    ("sql", "flat_weight", 1.0, "flat_weight=1.0"),
+    ("sql", "squash_correction", 1, "squash_correction=1"),  # true is not 1
+    ("soft-dqn", "fourier", 2, "fourier=2"),
+])
+def test_a_card_naming_a_removed_field_at_another_value_is_refused_in_one_line(tmp_path, algo, field, value, shown):
+    from composable_sql.policy_pt import export_pt, policy_from_pt
+
+    good = save_policy(tmp_path / "good", make_policy(), _old_card(algo))
+    pt = export_pt(good, tmp_path / "p.pt")
+    path = save_policy(tmp_path / "p", make_policy(), _old_card(algo, **{field: value}))
+    want = f"card config field {shown} is no longer supported (removed in issue 36); retrain"
+    with pytest.raises(CsqlError) as err:
+        load_policy(path)
+    assert str(err.value) == f"{path}: {want}"
+    blob = torch.load(pt, weights_only=True)  # the same card inside a .pt export
+    blob["card"] = json.dumps({**json.loads(blob["card"]), "config": _old_card(algo, **{field: value})["config"]})
+    torch.save(blob, pt)
+    with pytest.raises(CsqlError, match=f"{pt}: {want}".replace("(", r"\(").replace(")", r"\)")):
+        policy_from_pt(pt)
+
+
+def test_eval_and_finetune_take_the_golden_card_and_refuse_it_with_a_removed_option_on(tmp_path):
+    """The golden entry's card (written before the removal) names value_proposal, bandwidth_floor,
+    squash_correction and grad_clip at their defaults: it evaluates and is a fine-tuning init. With twin_q=true on
+    its card both commands stop with one line naming the field."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from composable_sql.cli.main import app
+    from composable_sql.finetune import plan_finetune
+
+    golden = json.loads((GOLDEN_ENTRY / CARD_FILE).read_text())["config"]["learner"]
+    assert {"value_proposal", "bandwidth_floor", "squash_correction", "grad_clip"} <= set(golden)
+    plan = plan_finetune(str(GOLDEN_ENTRY), "multigoal", steps=300)
+    assert not hasattr(plan.cfg, "value_proposal") and plan.cfg.hidden == (16, 16)
+    runner = CliRunner()
+    res = runner.invoke(app, ["eval", str(GOLDEN_ENTRY), "--task", "multigoal", "--episodes", "1", "--json"])
+    assert res.exit_code == 0, res.output
+
+    twin = tmp_path / "twin"
+    shutil.copytree(GOLDEN_ENTRY, twin)  # the card holds the payload hashes and is not hashed itself
+    card = json.loads((twin / CARD_FILE).read_text())
+    card["config"]["learner"]["twin_q"] = True
+    (twin / CARD_FILE).write_text(json.dumps(card))
+    want = f"error: {twin}: card config field twin_q=True is no longer supported (removed in issue 36); retrain"
+    for args in (["eval", str(twin), "--task", "multigoal", "--episodes", "1"],
+                 ["finetune", "--init", str(twin), "--task", "multigoal", "--steps", "300",
+                  "--registry", str(tmp_path / "reg")]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 1, res.output
+        assert [ln for ln in res.stderr.splitlines() if ln.strip()] == [want]

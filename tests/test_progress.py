@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import time
 
 from rich.console import Console
 
@@ -47,3 +48,22 @@ def test_the_loop_reports_updates_per_second_only_once_learning_starts():
     assert seen[0][1]["updates_per_s"] == 0.0  # steps 1-50: warm-up, no gradient step
     assert seen[2][1]["updates_per_s"] > 0.0 and seen[3][1]["updates_per_s"] > 0.0
     assert all(s["steps_per_s"] > 0.0 for _, s in seen)
+
+
+def test_the_rate_after_an_evaluation_counts_training_time_only():
+    """An evaluation (here one that takes a second, as a recording can) is not training: the tick after it reports
+    the loop's own rate, not 50 steps over the evaluation's second."""
+    seen: list[tuple[int, dict]] = []
+    loop = {"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 100, "eval_episodes": 1}
+
+    def slow_eval(t: int, policy) -> None:
+        if t == 100:
+            time.sleep(1.0)
+
+    out = train_on_task("multigoal", "sql", steps=200, seed=0, overrides=TINY_SQL, train_overrides=loop,
+                        progress=lambda t, s: seen.append((t, s)), on_eval=slow_eval)
+    rates = {t: s["steps_per_s"] for t, s in seen}
+    assert list(rates) == [50, 100, 150, 200]
+    assert rates[100] > 200.0  # 50 uniform-random multigoal steps take milliseconds; counting the second: < 50
+    curve = out.result.curve
+    assert curve[0]["wall_s"] - curve[0]["train_wall_s"] >= 1.0  # the evaluation's time is kept apart in the curve

@@ -140,7 +140,7 @@ def test_scene_poses_are_world_frame_xyzw_and_read_back_from_the_recording(tmp_p
     model = mujoco.MjModel.from_xml_string(SCENE_XML)
     data = mujoco.MjData(model)
     scene = MujocoScene(model)
-    assert [scene.body_names[b] for b in scene.bodies] == ["world", "box_body", "arm"]
+    assert [scene.body_names[b] for b in scene.bodies] == ["box_body", "arm"]  # the world body never moves
     pos, quat = [], []
     for _ in range(5):  # the free box falls; the arm is fixed, rotated 90 degrees about y
         mujoco.mj_step(model, data)
@@ -156,12 +156,13 @@ def test_scene_poses_are_world_frame_xyzw_and_read_back_from_the_recording(tmp_p
     rec.disconnect()
     ents = _entities(path)
     assert {"/world/bodies/box_body/visual", "/world/bodies/arm/cap", "/world/bodies/arm/tet"} <= ents
+    assert "/world/backdrop/floor" in ents and not any(e.startswith("/world/bodies/world") for e in ents)
     assert "/world/bodies/box_body/collision" not in ents
     q_arm = _series(path, "/world/bodies/arm", "RotationQuat")
     np.testing.assert_allclose(q_arm, np.tile([0.0, 0.7071068, 0.0, 0.7071068], (5, 1)), atol=1e-6)
     z_box = _series(path, "/world/bodies/box_body", "Translation3D")[:, 2]
     assert z_box.shape == (5,) and np.all(np.diff(z_box) < 0)  # falling
-    np.testing.assert_allclose(z_box, np.stack(pos)[:, 1, 2], rtol=1e-6)
+    np.testing.assert_allclose(z_box, np.stack(pos)[:, 0, 2], rtol=1e-6)  # box_body: the first posed body
 
 
 # --------------------------------------------------------------------------- point task (no MuJoCo)
@@ -211,6 +212,7 @@ def test_cli_rollout_writes_the_default_file_and_prints_its_path(tmp_path):
     want = Path("recordings/golden-multigoal-v1-multigoal-seed3.rrd")
     assert (tmp_path / want).is_file()
     assert f"open it with: rerun {want}" in res.stdout
+    assert f"or in a browser: rerun --web-viewer {want}" in res.stdout
     rows = _series(tmp_path / want, "/reward/total")
     ref = rollout(load_any(GOLDEN)[0], make_env("multigoal"), 2, 3)
     assert rows.shape[0] == sum(ref.lengths)
@@ -342,7 +344,8 @@ def test_composed_recording_has_each_constituents_q_and_the_divergence(tmp_path)
                                          "--quiet", *tiny])
             assert res.exit_code == 0, res.output
         res = runner.invoke(_app(), ["compose", "point-reach-left", "point-reach-up", "--weights", "0.3,0.7",
-                                     "--fit-steps", "5", "--bound-iterations", "1", "--eval-episodes", "0"])
+                                     "--fit-steps", "5", "--bound-iterations", "1", "--eval-episodes", "0",
+                                     "--no-correct"])  # the energy is then Q_Sigma itself
         assert res.exit_code == 0, res.output
         task = "point-reach-left+point-reach-up"
         outs = {}
@@ -626,3 +629,163 @@ def test_combined_task_without_a_mujoco_scene_records_without_one(tmp_path):
     assert "/world/eef" in ents and not any(e.startswith(("/world/bodies", "/world/markers")) for e in ents)
     with pytest.raises(CsqlError, match="--video needs a MuJoCo task"):
         record_rollouts(policy, lambda: env, 1, 0, tmp_path / "v.rrd", video=True)
+
+
+# --------------------------------------------------------------------------- what the viewer opens on (issue 42)
+ARENA_XML = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 3 .1" group="1"/>
+    <geom name="wall" type="box" pos="0 3 1.5" size="3 .01 1.5" contype="0" conaffinity="0" group="1"/>
+    <body name="target" mocap="true" pos="0 0 -1">
+      <geom name="handle" type="box" size=".05 .05 .05" contype="0" conaffinity="0" group="2"/>
+    </body>
+    <body name="link" pos="0 0 1">
+      <freejoint/>
+      <geom name="link_vis" type="capsule" size=".05 .2" contype="0" conaffinity="0" group="1"/>
+      <geom name="link_col" type="capsule" size=".05 .2" group="0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_arena_and_mocap_handles_are_the_backdrop_and_the_world_floor_is_no_collision_duplicate(tmp_path):
+    model = mujoco.MjModel.from_xml_string(ARENA_XML)
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in drawn_geoms(model)]
+    assert names == ["floor", "wall", "handle", "link_vis"]  # the collidable floor is not a duplicate of the wall
+    scene = MujocoScene(model)
+    assert [scene.body_names[b] for b in scene.bodies] == ["target", "link"]  # the mocap handle moves: posed
+    paths = {g.name: f"{scene.body_path(g.body)}/{g.name}" for g in scene.geoms}
+    assert paths == {"floor": "world/backdrop/floor", "wall": "world/backdrop/wall",
+                     "handle": "world/backdrop/target/handle", "link_vis": "world/bodies/link/link_vis"}
+
+
+def _rrd_print_blueprint(path: Path) -> dict[str, dict[str, str]]:
+    """The blueprint a .rrd carries, read back with `rerun rrd print -vvv`: {entity: {component: cell}}.
+
+    Only the blueprint store's entities (/view/..., /container/..., /viewport, /*_panel); a cell is the
+    printed text of the entity's one row, e.g. '[3D]' or '[+ $origin/**, - /world/backdrop/**]'.
+    """
+    import shutil
+
+    exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    if not Path(exe).exists():
+        pytest.skip("no rerun executable to read the blueprint back with")
+    out = subprocess.run([exe, "rrd", "print", "-vvv", str(path)], capture_output=True, text=True, timeout=120,
+                         check=True).stdout
+    rows: dict[str, dict[str, str]] = {}
+    entity, header = None, None
+    for line in out.splitlines():
+        if line.startswith("Chunk("):
+            entity, header = line.split(" - ")[1].strip(), None
+        elif entity and entity.startswith(("/view", "/container", "/viewport", "/time_panel", "/blueprint_panel",
+                                           "/selection_panel")):
+            cells = [c.strip(" │") for c in line.split("┆")]
+            if header is None and cells[0].endswith("RowId"):
+                header = [c.split()[-1] if c.split() else "" for c in cells]
+            elif header is not None and cells[0].lstrip("│ ").startswith("row_"):
+                rows.setdefault(entity, {}).update(zip(header, cells, strict=False))
+    return rows
+
+
+def _in_view(entity: str, rules: list[str], origin: str) -> bool:
+    """Whether a view's contents (Rerun query rules, '$origin' substituted) include ``entity``: the most
+    specific matching rule wins (an exact path before a subtree, a longer subtree before a shorter one)."""
+    best: tuple[int, bool] | None = None
+    for rule in rules:
+        sign, path = rule.split(" ", 1) if rule[:1] in "+-" else ("+", rule)
+        path = "/" + path.replace("$origin", origin).strip("/")
+        subtree = path.endswith("/**")
+        base = path.removesuffix("/**") or "/"
+        hit = entity == base or (subtree and (base == "/" or entity.startswith(base + "/")))
+        if hit:
+            rank = 2 * len(base) + (0 if subtree else 1)
+            if best is None or rank >= best[0]:
+                best = (rank, sign == "+")
+    return bool(best and best[1])
+
+
+def test_recording_opens_on_step_with_a_3d_view_of_the_world_without_its_backdrop(tmp_path):
+    """Read back from the file: the blueprint's 3-D view (origin, contents, the step-timeline trail), the timelines."""
+    path = tmp_path / "box.rrd"
+    record_rollouts(_box_policy(), _BoxEnv, 2, 0, path)
+    rec = rdf.load_recording(str(path))
+    # rerun 0.23's blueprint cannot name the active timeline; its viewer opens on the first timeline of the
+    # recording's own in name order (not log_time / log_tick): with `step` the only one, that is `step`
+    assert {c.name for c in rec.schema().index_columns()} == {"step", "log_time", "log_tick"}
+
+    bp = _rrd_print_blueprint(path)
+    views = {e: r for e, r in bp.items() if e.count("/") == 2 and e.startswith("/view/") and "ViewClass" in r}
+    (scene,) = [e for e, r in views.items() if r["ViewClass"] == "[3D]"]
+    assert views[scene]["ViewOrigin"] == "[world]" and views[scene]["Name"] == "[scene]"
+    rules = [r.strip() for r in bp[f"{scene}/ViewContents"]["QueryExpression"].strip("[]").split(",")]
+    assert rules == ["+ $origin/**", "- /world/backdrop/**"]
+    trail = bp[f"{scene}/ViewContents/overrides/world/eef"]["VisibleTimeRange"]
+    assert "timeline: step" in trail and "CursorRelative=0" in trail  # the path so far, on the step timeline
+    assert {r["ViewClass"] for r in views.values()} == {"[3D]", "[TextLog]", "[TimeSeries]"}
+    assert "/viewport" in bp and "/time_panel" in bp
+
+    # the view covers the workspace: every /world entity but the backdrop, which is recorded but left out
+    world = {e for e in _entities(path) if e.startswith("/world/")}
+    backdrop = {e for e in world if e.startswith("/world/backdrop")}
+    assert backdrop == {"/world/backdrop/floor"}
+    assert {"/world/bodies/box_body/visual", "/world/bodies/arm/cap", "/world/eef", "/world/eef_path",
+            "/world/target"} <= world
+    assert all(_in_view(e, rules, "world") for e in world - backdrop)
+    assert not any(_in_view(e, rules, "world") for e in backdrop)
+
+
+def test_episodes_are_told_apart_on_the_one_timeline(tmp_path):
+    path = tmp_path / "box.rrd"
+    record_rollouts(_box_policy(), _BoxEnv, 3, 0, path)
+    np.testing.assert_array_equal(_series(path, "/episode")[:, 0], np.repeat([0, 1, 2], 6))
+    colors = _series(path, "/world/eef", "Color")[:, 0]  # one packed rgba per row, one colour per episode
+    assert [len(set(colors[i * 6:(i + 1) * 6])) for i in range(3)] == [1, 1, 1] and len(set(colors)) == 3
+    table = rdf.load_recording(str(path)).view(index="step", contents="/events").select().read_all()
+    logged = set(zip(table.column("step").to_pylist(), (t[0] for t in table.column("/events:Text").to_pylist()),
+                     strict=True))
+    for i in range(3):
+        assert (6 * i, f"episode {i} starts (step {6 * i})") in logged
+        assert any(s == 6 * i + 5 and t.startswith(f"episode {i} ends (step {6 * i + 5}): return") for s, t in logged)
+
+
+def test_the_arm_scene_in_view_is_the_workspace_not_the_arena_walls():
+    """The 3-D view's default camera frames the bounding box of what the view shows (issue 42: robosuite's
+    arena walls, a room around everything, filled the view as one grey box): the drawn geoms in view at the
+    reset pose and the markers lie within a box not much bigger than the workspace; the walls do not."""
+    from composable_sql.recording import SCENE_CONTENTS
+    from composable_sql.tasks.robosuite_tasks import COLUMN_XY, TABLE_TOP, WORKSPACE
+
+    env, _ = _arm_env_and_policy("reach-left")
+    env.reset(seed=0)
+    model, data = env.unwrapped.mujoco_model_data()
+    scene = MujocoScene(model)
+
+    def corners(g: int) -> np.ndarray:
+        """World-frame corners of geom g's box hull (its mesh's vertices for a mesh)."""
+        kind, size = model.geom_type[g], model.geom_size[g]
+        if kind == GEOM_MESH:
+            m = model.geom_dataid[g]
+            local = model.mesh_vert[model.mesh_vertadr[m]:model.mesh_vertadr[m] + model.mesh_vertnum[m]]
+        else:
+            half = {GEOM_BOX: size, GEOM_SPHERE: [size[0]] * 3, GEOM_CAPSULE: [size[0], size[0], size[0] + size[1]],
+                    GEOM_PLANE: [size[0], size[1], 0.0]}.get(kind, [size[0], size[0], size[1]])
+            local = np.array(np.meshgrid(*[[-h, h] for h in half])).reshape(3, -1).T
+        return data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
+
+    in_view, out_of_view = [], []
+    for g in drawn_geoms(model):
+        entity = f"/{scene.body_path(int(model.geom_bodyid[g]))}/geom"
+        (in_view if _in_view(entity, SCENE_CONTENTS, "world") else out_of_view).append(corners(g))
+    for m in env.unwrapped.markers().values():
+        half = np.asarray(m.get("half_sizes", [m.get("radius", 0.0)] * 2 + [m.get("half_length", 0.0)]))
+        in_view.append(np.asarray(m["pos"]) + np.array([-half, half]))
+    pts = np.concatenate(in_view)
+    low, high = pts.min(0), pts.max(0)
+    w_low, w_high = WORKSPACE
+    assert np.all(low <= w_low + 1e-6) and np.all(high >= w_high - 1e-6)  # the workspace box is in view
+    assert low[2] <= TABLE_TOP[2] and np.all(low[:2] <= COLUMN_XY) and np.all(high[:2] >= COLUMN_XY)
+    assert np.all(high - low < 2.0), (low, high)  # ~1.5 m: the table, the arm on its pedestal, the workspace
+    walls = np.concatenate(out_of_view)
+    assert np.any(walls.max(0) - walls.min(0) > 4.0)  # the arena (left out) spans metres

@@ -195,11 +195,13 @@ def test_round_trip_of_every_kind_through_folder_and_pt(reg, tmp_path, kind, cls
 
 def test_state_sample_is_cut_so_the_entry_stays_under_the_limit(tmp_path):
     small = Registry(tmp_path / "r", max_entry_bytes=260_000)
-    policy = energy()  # ~1 kB of weights; 260 kB - 200 kB card allowance leaves ~59 kB = 7k rows of 8 bytes
+    # weights: Q 2x8 + 8 + 2x8 + 8x8 + 8 + 8 + 1 = 121 floats, sampler 2x8 + 8 + 2x8 + 8x8 + 8 + 2x8 + 2 = 130:
+    # 251 x 4 = 1004 bytes; 260 000 - 200 000 card allowance - 1004 = 58 996 bytes = 7374 whole rows of 8 bytes
+    policy = energy()
     entry = small.save("a", policy, {"kind": "trained"}, states(20_000))
     card = small.show("a")
     kept = card["replay_state_sample"]["kept"]
-    assert 6000 < kept < 7500 and card["replay_state_sample"]["offered"] == 20_000
+    assert kept == 7374 and card["replay_state_sample"]["offered"] == 20_000
     np.testing.assert_array_equal(load_replay_states(entry.path), states(20_000)[:kept])
     assert "replay_state_sample" not in small.show(small.save("b", policy, {}, states(100)).ref)
 
@@ -217,8 +219,11 @@ def test_an_oversized_transition_sample_is_cut_to_random_rows_and_the_states_get
     entry = small.save("a", policy, {"kind": "trained"}, states(20_000), transitions=trans)
     card = small.show("a")
     kept = card["replay_transition_sample"]["kept"]
-    budget = 260_000 - 200_000 - sum(t.numel() * 4 for t in policy.state_dict().values())
-    assert kept == int(budget * TRANSITION_SHARE) // 28 and card["replay_transition_sample"]["offered"] == n
+    # the budget is 58 996 bytes (test_state_sample_is_cut_...); 70% of it is 41 297 bytes = 1474 rows of 28 bytes;
+    # the states get the rest, 58 996 - 1474 x 28 = 17 724 bytes = 2215 rows of 8 bytes
+    assert TRANSITION_SHARE == 0.7
+    assert kept == 1474 and card["replay_transition_sample"]["offered"] == n
+    assert card["replay_state_sample"]["kept"] == 2215
     got = load_replay_transitions(entry.path)
     first = got["obs"][:, 0]
     assert len(first) == kept and np.all(np.diff(first) > 0)  # distinct rows, in their order

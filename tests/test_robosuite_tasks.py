@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from composable_sql.errors import CsqlError
 from composable_sql.tasks import get_task, make_env
 from composable_sql.tasks import robosuite_tasks as rt
+from tests.helpers import UNBOUNDED_WARNING
 
 FAMILY = list(rt.FAMILY)
 ACTIONS = np.random.default_rng(0).uniform(-1, 1, (30, 3)).astype(np.float32)
@@ -68,7 +69,9 @@ def test_family_task_passes_check_env(envs, name):
 def test_rs_task_passes_check_env_and_truncates():
     env = make_env("rs/Lift")
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # unbounded Box: robosuite's proprio state has no bounds
+        warnings.simplefilter("error")  # any other check_env warning fails the test
+        # unbounded Box: robosuite's proprio state has no bounds
+        warnings.filterwarnings("ignore", message=UNBOUNDED_WARNING)
         check_env(env.unwrapped, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert obs.dtype == np.float32 and env.action_space.shape == (4,)  # OSC_POSITION + gripper

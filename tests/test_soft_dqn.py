@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from composable_sql.algos import train_on_task
 from composable_sql.cli.main import app
-from composable_sql.soft_dqn import SoftDQNConfig, SoftDQNLearner
+from composable_sql.soft_dqn import FOURIER, SoftDQNConfig, SoftDQNLearner
 
 runner = CliRunner()
 
@@ -44,9 +44,10 @@ def test_td_target_is_reward_plus_discounted_soft_value_of_the_target_net():
 
 
 def test_coordinate_features_locate_the_cell():
-    learner = SoftDQNLearner(78, 4, 6, 13, SoftDQNConfig(fourier=0, hidden=(8,)), "cpu", seed=0)
+    learner = SoftDQNLearner(78, 4, 6, 13, SoftDQNConfig(hidden=(8,)), "cpu", seed=0)
     x = learner.policy.features(torch.tensor([0, 12, 65, 77]))
-    assert torch.allclose(x, torch.tensor([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]]))
+    assert x.shape == (4, 2 + 4 * FOURIER)  # (row, col), then sin / cos at frequencies 1..FOURIER
+    assert torch.allclose(x[:, :2], torch.tensor([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]]))
 
 
 def test_soft_dqn_resumes_exactly_from_a_checkpoint(tmp_path):
