@@ -175,8 +175,9 @@ def _callback_cls():
             print(f"finished {trial.config['trial']['entry']}: {score}", flush=True)
 
         def on_trial_error(self, iteration, trials, trial, **info):
-            print(f"failed   {trial.config['trial']['entry']} (Tune retries it from its last checkpoint up to "
-                  "--max-failures times)", flush=True)
+            where = getattr(trial, "path", None)
+            print(f"failed   {trial.config['trial']['entry']}" + (f" (traceback: {where}/error.txt)" if where else ""),
+                  flush=True)
 
     return SweepLines
 
@@ -187,7 +188,6 @@ def make_tuner(plan: SweepPlan, sid: str, command: str):
     from composable_sql.sweep_trial import run_trial
 
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")  # experiment state at most 1 s old when killed
-    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # wanted: see above
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: no tables (SweepLines prints one line a trial)
     trainable = tune.with_resources(run_trial, {"cpu": plan.threads})
     exp = join(plan.out, EXPERIMENT)
@@ -199,7 +199,10 @@ def make_tuner(plan: SweepPlan, sid: str, command: str):
     run_config = tune.RunConfig(
         name=EXPERIMENT, storage_path=plan.out, verbose=0, callbacks=[_callback_cls()()],
         failure_config=tune.FailureConfig(max_failures=plan.max_failures),
-        checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+        # every checkpoint is kept while its trial runs: with num_to_keep, Tune deletes old ones as new ones come,
+        # and a driver killed between two experiment-state saves leaves a state naming a deleted checkpoint
+        # ("does not exist on storage anymore"); a finished trial's older checkpoints go at the end (prune)
+        checkpoint_config=tune.CheckpointConfig(num_to_keep=None),
     )
     # reuse_actors: a trial starts in a worker that has already imported torch and the tasks (seconds saved a trial;
     # every run seeds its own generators, so a reused process trains exactly as a fresh one)
@@ -232,6 +235,22 @@ def collect(grid, plan: SweepPlan) -> tuple[list[dict], list[dict]]:
     return runs, errors
 
 
+def prune_checkpoints(grid, out: str) -> int:
+    """Delete all but the last checkpoint of each finished trial (local storage; called after ``fit``, when the
+    experiment state is final: a finished trial is never restored). Returns how many were deleted."""
+    import shutil
+
+    gone = 0
+    for result in grid if not is_uri(out) else ():
+        if not (result.metrics or {}).get("run_json"):
+            continue
+        old = sorted(Path(result.path).glob("checkpoint_*"))[:-1]
+        for folder in old:
+            shutil.rmtree(folder, ignore_errors=True)
+            gone += 1
+    return gone
+
+
 def provenance() -> dict:
     """Machine (bench/common.py's ``machine()`` in a source checkout) and the package's git commit."""
     from composable_sql.policy_io import code_version
@@ -257,6 +276,9 @@ def run_sweep(plan: SweepPlan, command: str, echo: Callable[[str], None] = print
         tuner, resumed = make_tuner(plan, sid, command)
         echo(f"{'resuming' if resumed else 'running'} {len(plan.trials)} trials on {where} "
              f"({plan.threads} CPU(s) each); results in {plan.out}")
+        import logging
+
+        logging.getLogger("ray.tune").setLevel(logging.CRITICAL)  # a trial's traceback: SweepLines names its file
         grid = tuner.fit()
         cluster = {"ray": ray.__version__, "where": where, "nodes": len(ray.nodes()),
                    "cpus": ray.cluster_resources().get("CPU")}
@@ -264,6 +286,7 @@ def run_sweep(plan: SweepPlan, command: str, echo: Callable[[str], None] = print
         if started:
             ray.shutdown()
     runs, errors = collect(grid, plan)
+    prune_checkpoints(grid, plan.out)
     results = {"format": "csql-sweep-results-1", "command": command, "machine": provenance(),
                "sweep": {"id": sid, "out": plan.out, "registry": plan.registry, "trials": len(plan.trials),
                          "threads_per_trial": plan.threads, "mujoco_gl": plan.mujoco_gl, **cluster},

@@ -155,6 +155,15 @@ def run_record(trial: Trial, curve: list, entry: str | None, wall_s: float, star
             "loop_wall_s": None if loop_wall_s is None else round(loop_wall_s, 3), "resumed_from_step": start_step}
 
 
+def _rows_at_end(trial: Trial, curve: list[dict]) -> None:
+    """Report a run's evaluation rows after it (peers, tabular learners: no checkpoint hook); the last one comes
+    with the final report."""
+    from ray import tune
+
+    for row in curve[:-1]:
+        tune.report({**scalars(row), "trial": trial.key})
+
+
 def _final(record: dict) -> None:
     from ray import tune
 
@@ -176,10 +185,7 @@ def run_trial(config: dict) -> None:
 
         log_event(log, trial, "start", step=0)
         run = run_peer(trial, tcfg, sweep["threads"])
-        from ray import tune
-
-        for row in run["curve"][:-1]:
-            tune.report({**scalars(row), "trial": trial.key})
+        _rows_at_end(trial, run["curve"])
         _final(run_record(trial, run["curve"], None, time.perf_counter() - t0, 0, tcfg.steps))
         log_event(log, trial, "end", step=tcfg.steps)
         return
@@ -192,14 +198,15 @@ def run_trial(config: dict) -> None:
     _train(trial, sweep, algo_obj, cfg, tcfg, log, t0)
 
 
-def packaged_prefill(trial: Trial, algo_obj, replay_size: int) -> tuple[dict | None, dict | None]:
-    """(rows, record) of the task's packaged pre-fill, as ``csql train`` uses by default; (None, None) if none."""
-    if algo_obj.action != "continuous":
+def packaged_prefill(trial: Trial, algo_obj, cfg) -> tuple[dict | None, dict | None]:
+    """(rows, record) of the task's packaged pre-fill, as ``csql train`` uses by default (continuous learners);
+    (None, None) if none."""
+    if algo_obj.action != "continuous" or not algo_obj.replay:
         return None, None
     from composable_sql.prefill import packaged_prefill as load
     from composable_sql.tasks import get_task, make_env
 
-    got = load(get_task(trial.task), make_env(trial.task), replay_size)
+    got = load(get_task(trial.task), make_env(trial.task), cfg.replay_size)
     return got if got is not None else (None, None)
 
 
@@ -222,13 +229,15 @@ def _train(trial: Trial, sweep: dict, algo_obj, cfg, tcfg, log: str | None, t0: 
             kwargs = {"progress": reporter, "checkpoint": ck, "resume": ck if start else None}
         rows, record = None, None
         if sweep.get("prefill", True):
-            rows, record = packaged_prefill(trial, algo_obj, cfg.replay_size)
+            rows, record = packaged_prefill(trial, algo_obj, cfg)
         if record is not None:  # a resumed run's replay holds the rows; its checkpoint names their source
             kwargs.update(prefill=None if start else rows, prefill_record=record)
         out = train_on_task(trial.task, trial.algo, trial.steps, trial.seed, None, trial.overrides, extra or None,
                             "cpu", **kwargs)
         if reporter is not None:
             reporter(out.result.steps)  # any rows after the last checkpoint the hook saw
+        else:
+            _rows_at_end(trial, out.result.curve)
         entry = save_trial_entry(sweep["registry"], trial, out, sweep, record)
         log_event(log, trial, "end", step=out.result.steps, entry=entry.ref)
         _final(run_record(trial, out.result.curve, entry.ref, time.perf_counter() - t0, start, out.result.steps,

@@ -7,9 +7,11 @@ The sweep tests share one 2-CPU Ray session, started by the ``ray_session`` fixt
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -209,6 +211,8 @@ def test_sweep_trials_equal_plain_train_on_task_runs(sweep_a):
             assert _metrics(run["curve"]) == _metrics(alone.result.curve)
     finally:
         torch.set_num_threads(threads)
+    trial_dirs = sorted((sweep_a / "tune").glob("t-*"))
+    assert len(trial_dirs) == 4 and all(len(list(d.glob("checkpoint_*"))) == 1 for d in trial_dirs)  # pruned
     assert sorted(r["entry"] for r in results["runs"]) == [
         "multigoal-sql-alpha1-s0@1", "multigoal-sql-alpha1-s1@1", "multigoal-sql-alpha10-s0@1",
         "multigoal-sql-alpha10-s1@1"]
@@ -238,23 +242,74 @@ def test_rerun_with_other_settings_is_refused(sweep_a):
     assert res.exit_code == 1 and "holds a sweep with other settings" in res.output, res.output
 
 
-def _kill_when_resumable(proc: subprocess.Popen, out: Path, timeout: float = 400) -> None:
-    """SIGKILL the driver once a trial has ended and every unfinished running trial has a checkpoint 2 s old
-    (Tune's experiment state is saved every second: that checkpoint is then the one it resumes from)."""
+def _tune_state(out: Path) -> dict[str, tuple[str, int]]:
+    """trial key -> (status, step of its last report) in the experiment state Tune saved (what a restore reads; every
+    report of an evaluation row carries that step's checkpoint)."""
+    from composable_sql.sweep_grid import Trial
+
+    files = sorted((out / "tune").glob("experiment_state-*.json"), key=lambda f: f.stat().st_mtime)
+    try:
+        state = json.loads(files[-1].read_text()) if files else {"trial_data": []}
+    except (ValueError, OSError):  # being written
+        return {}
+    seen = {}
+    for data in state["trial_data"]:
+        trial, meta = (json.loads(x) if isinstance(x, str) else x for x in data)
+        step = int((meta.get("last_result") or {}).get("step") or 0)
+        seen[Trial.from_dict(trial["config"]["trial"]).key] = (trial["status"], step)
+    return seen
+
+
+def _kill_when_resumable(proc: subprocess.Popen, out: Path, timeout: float = 400) -> dict[str, tuple[str, int]]:
+    """SIGKILL the driver once a trial has ended and Tune's saved state has another one running with a checkpoint
+    part-way; returns that state."""
     t0 = time.time()
     while time.time() - t0 < timeout:
         assert proc.poll() is None, "the sweep ended before it could be killed"
-        ev = _events(out)
-        ended = {e["trial"] for e in ev if e["event"] == "end"}
-        running = {e["trial"] for e in ev if e["event"] == "start"} - ended
-        old = {e["trial"] for e in ev if e["event"] == "checkpoint" and time.time() - e["time"] > 2}
-        if ended and running and running <= old:
+        ended = {e["trial"] for e in _events(out) if e["event"] == "end"}
+        state = _tune_state(out)
+        if ended and any(status == "RUNNING" and 0 < step < 600 and key not in ended
+                         for key, (status, step) in state.items()):
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-            return
-        time.sleep(0.2)
+            return state
+        time.sleep(0.05)
     proc.kill()
     pytest.fail("no moment to kill the sweep came")
+
+
+def test_killed_driver_resumes_with_the_same_command(sweep_a, ray_session, tmp_path):
+    out = tmp_path / "b"
+    cmd = [sys.executable, "-m", "composable_sql.cli.main", *SWEEP, "--out", str(out), "--address", ray_session]
+    env = {**os.environ, "RAY_ADDRESS": ""}
+    with open(tmp_path / "first.log", "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        state = _kill_when_resumable(proc, out)
+    before = _events(out)
+    ended_before = {e["trial"] for e in before if e["event"] == "end"}
+    assert not (out / "results.json").exists()
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    ev = _events(out)
+    after = ev[len(before):]
+    assert len({e["trial"] for e in ev}) == 4
+    for key in {e["trial"] for e in ev}:
+        mine = [e for e in ev if e["trial"] == key]
+        assert len([e for e in mine if e["event"] == "end"]) == 1, mine  # every trial ends, once
+        starts = [e["step"] for e in after if e["trial"] == key and e["event"] == "start"]
+        if key in ended_before:  # a finished trial is not run again (at most found saved: "skip")
+            assert not starts, mine
+        status, step = state.get(key, ("PENDING", 0))
+        if status == "RUNNING" and step > 0:  # killed part-way: it goes on from its checkpoint, never from 0
+            assert all(s >= step for s in starts), (mine, state)
+    resumed = [e for e in after if e["event"] == "start" and e["step"] > 0]
+    assert resumed, (ev, state)  # the kill left a trial half-way, and it went on from its checkpoint
+    a = {r["key"]: r for r in json.loads((sweep_a / "results.json").read_text())["runs"]}
+    b = {r["key"]: r for r in json.loads((out / "results.json").read_text())["runs"]}
+    assert a.keys() == b.keys()
+    for key, run in b.items():  # the same parameters and evaluations as the uninterrupted sweep
+        assert _same_weights(_weights(out / "registry", run["entry"]), _weights(sweep_a / "registry", a[key]["entry"]))
+        assert _metrics(run["curve"]) == _metrics(a[key]["curve"])
 
 
 def test_four_trials_save_into_one_registry_at_once(ray_session, tmp_path):
