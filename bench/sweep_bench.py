@@ -48,12 +48,17 @@ def run_bench_sweep(opts: SweepOptions, args: argparse.Namespace, part: str | No
         plan = build_plan(opts)
     except CsqlError as e:
         raise SystemExit(f"error: {e}") from None
+    for note in plan.notes:
+        print(note)
     if args.dry_run:
         for i, t in enumerate(plan.trials, 1):
             print(f"{i:4d}  {t.key}")
         print(f"{len(plan.trials)} trials; sweep folder {plan.out}")
         return None
-    results = run_sweep(plan, command())
+    try:
+        results = run_sweep(plan, command())
+    except CsqlError as e:  # e.g. a local Ray that does not start, a cluster address nothing answers at
+        raise SystemExit(f"error: {e}") from None
     if results["errors"]:
         first = results["errors"][0]
         raise SystemExit(f"error: {len(results['errors'])} trial(s) failed (first: {first['key']}: {first['error']}); "

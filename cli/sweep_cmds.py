@@ -1,4 +1,4 @@
-"""``csql sweep`` (seeds x tasks x settings on Ray Tune) and ``csql sweep-report`` (tables, intervals, a figure).
+"""``csql sweep`` (seeds x tasks x settings x inits on Ray Tune) and ``csql sweep-report`` (tables, a figure).
 
 Thin: parse, call ``composable_sql.sweep_plan`` / ``sweep_runner`` / ``sweep_report``, print.
 """
@@ -32,6 +32,9 @@ def sweep(
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Config override key=value for every trial (see `csql config`); repeatable.")] = None,
     steps: Annotated[int | None, typer.Option(help="Env steps per trial (default: each task's suggestion).")] = None,
+    init: Annotated[str | None, typer.Option(
+        help="Fine-tune from these, comma-separated, as `csql finetune --init` (entries of --registry, policy folders, "
+             ".pt files; scratch: fresh networks): a grid axis.")] = None,
     out: Annotated[str | None, typer.Option(
         help="The sweep's folder (or a URI Ray's storage accepts); the same --out resumes it. Required.")] = None,
     registry: Annotated[str | None, typer.Option(help="Registry for the trained entries (default: OUT/registry).")]
@@ -52,14 +55,15 @@ def sweep(
         "--config", help="A TOML file with the same keys (task, seeds, algo, grid, set, steps, out, ...).")] = None,
     dry_run: Annotated[bool, typer.Option(help="Print every trial and the count; start nothing.")] = False,
 ):
-    """Train every task x seed x algo x --grid setting as a Ray Tune trial (local Ray, or a cluster)."""
+    """Train (or, with --init, fine-tune) every task x seed x algo x --grid setting as a Ray Tune trial (local Ray,
+    or a cluster)."""
     from composable_sql.sweep_grid import PEER_ALGOS
     from composable_sql.sweep_plan import build_plan, merge_options, options_from_toml
 
     flags = {"task": task, "seeds": seeds, "algo": algo, "grid": grid or [], "set": set_ or [], "steps": steps,
              "out": out, "registry": registry, "cpus": cpus, "threads_per_trial": threads_per_trial,
              "address": address, "max_failures": max_failures, "mujoco_gl": mujoco_gl,
-             "prefill": False if no_prefill else None}
+             "prefill": False if no_prefill else None, "init": init}
     plan = build_plan(merge_options(flags, options_from_toml(config) if config is not None else None))
     for note in plan.notes:
         err_console.print(note, markup=False, highlight=False, soft_wrap=True)

@@ -18,7 +18,10 @@ from composable_sql.errors import CsqlError
 
 PEER_ALGOS = ("sb3-sac",)
 """Stable-Baselines3 learners run beside ours (``sweep_peers``); they take no ``--grid`` axes or learner fields."""
-OWN_FLAGS = {"seed": "--seeds", "steps": "--steps", "task": "--task", "algo": "--algo"}
+MAX_SWEEP_SEEDS = 10_000
+"""The most seeds ``--seeds`` takes (each is a trial per task and setting; a typo like ``0-99999999`` is refused
+before it is expanded)."""
+OWN_FLAGS = {"seed": "--seeds", "steps": "--steps", "task": "--task", "algo": "--algo", "init": "--init"}
 """Keys that have their own sweep flag (not ``--grid`` or ``--set`` axes)."""
 
 
@@ -88,23 +91,34 @@ def parse_list(text: str, flag: str) -> list[str]:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``0-9`` (inclusive), ``0,3,5`` or both (``0-4,10``); a range that ends before it starts is refused."""
+    """``0-9`` (inclusive), ``0,3,5`` or both (``0-4,10``); a range that ends before it starts is refused, and so are
+    more than ``MAX_SWEEP_SEEDS`` seeds (counted before a range is expanded)."""
     from composable_sql.cli.checks import MAX_SEED
 
-    seeds: list[int] = []
+    spans: list[tuple[int, int]] = []
     for item in parse_list(str(text), "--seeds"):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", item)
         if not m:
             raise CsqlError(f"--seeds {text!r}: {item!r} is not a seed or a range like 0-9")
-        lo, hi = int(m[1]), int(m[2] if m[2] is not None else m[1])
+        # a number too long for int() (Python refuses over 4300 digits) is out of range anyway
+        lo, hi = (int(d.lstrip("0") or "0") if len(d.lstrip("0")) <= 20 else MAX_SEED + 1
+                  for d in (m[1], m[2] if m[2] is not None else m[1]))
         if hi < lo:
             raise CsqlError(f"--seeds {text!r}: the range {item} ends before it starts (write {hi}-{lo})")
         if hi > MAX_SEED:
             raise CsqlError(f"--seeds {text!r}: seeds must be between 0 and {MAX_SEED}")
-        seeds.extend(range(lo, hi + 1))
-    dup = next((s for i, s in enumerate(seeds) if s in seeds[:i]), None)
-    if dup is not None:
-        raise CsqlError(f"--seeds {text!r}: seed {dup} is given twice")
+        spans.append((lo, hi))
+    total = sum(hi - lo + 1 for lo, hi in spans)
+    if total > MAX_SWEEP_SEEDS:
+        raise CsqlError(f"--seeds {text!r}: {total} seeds; at most {MAX_SWEEP_SEEDS} seeds in one sweep")
+    seeds: list[int] = []
+    seen: set[int] = set()
+    for lo, hi in spans:
+        for s in range(lo, hi + 1):
+            if s in seen:
+                raise CsqlError(f"--seeds {text!r}: seed {s} is given twice")
+            seen.add(s)
+            seeds.append(s)
     return seeds
 
 
@@ -113,6 +127,8 @@ def _key(item: str, flag: str) -> tuple[str, str]:
     key = key.strip().replace("-", "_")
     if not sep or not key:
         raise CsqlError(f"{flag} {item!r}: expected KEY=VALUE" + ("S (V1,V2,...)" if flag == "--grid" else ""))
+    if not (key.isascii() and key.isidentifier()):  # config fields are; a line break in a message is not one line
+        raise CsqlError(f"{flag} {item!r}: {key!r} is not a config field name (see csql config)")
     if key in OWN_FLAGS:
         raise CsqlError(f"{flag} {key}: give it with {OWN_FLAGS[key]}, its own flag")
     return key, values

@@ -1,7 +1,15 @@
 """A sweep's plan: its options (flags or a TOML file with the same keys), every trial, all checked before Ray starts.
 
 Each trial's configs are built by the library's own ``composable_sql.algos.prepare`` (the call ``csql train`` makes),
-so a value ``csql train`` refuses is refused here, for the first trial that has it, before anything runs.
+or, for a fine-tuning trial (``--init REF``), by ``composable_sql.finetune.plan_finetune`` (the call ``csql finetune``
+makes, which also loads the init and checks it against the task), so a value those commands refuse is refused here,
+for the first trial that has it, before anything runs.
+
+``--init A,B,scratch``: the inits are the sweep's first grid axis (``init``), so every other axis and every seed runs
+from each of them, and a trial's setting names its init (``sql init=explore-sql-s0@1``). A registry name is resolved
+in the sweep's ``--registry`` to ``name@version`` when the plan is made (a rerun finds the same version); a policy
+folder or ``.pt`` file becomes its absolute path; ``scratch`` is an ordinary soft Q-learning trial from fresh networks
+(``csql train``), the comparison a fine-tuning sweep needs.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ from composable_sql.sweep_grid import (
 from composable_sql.sweep_store import is_uri
 
 OPTION_KEYS = ("task", "seeds", "algo", "grid", "set", "steps", "out", "registry", "cpus", "threads_per_trial",
-               "address", "max_failures", "mujoco_gl", "prefill")
+               "address", "max_failures", "mujoco_gl", "prefill", "init")
 """The keys of ``--config FILE.toml`` (the flags' names, ``-`` or ``_``)."""
 
 
@@ -49,6 +57,32 @@ class SweepOptions:
     mujoco_gl: str | None = None
     prefill: bool = True
     """Pre-fill the replay with the task's packaged exploration data where it has one, as ``csql train`` does."""
+    init: str | None = None
+    """Fine-tune from these pretrained policies, comma-separated (registry entries, policy folders, ``.pt`` files;
+    ``scratch``: train from fresh networks); None: training trials only."""
+
+
+INIT = "init"
+"""The grid axis of ``--init``: a trial's init, as its setting names it."""
+SCRATCH = "scratch"
+"""The ``--init`` value of a trial trained from scratch (a registry entry of that name: write ``scratch@N``)."""
+FINETUNE_ALGO = "sql"
+"""The learner of fine-tuning trials (``csql finetune`` fine-tunes with soft Q-learning) and of their scratch runs."""
+
+
+def trial_init(trial: Trial) -> str | None:
+    """The trial's init as its setting names it (``scratch`` included); None for a training sweep's trial."""
+    return dict(trial.setting).get(INIT)
+
+
+def is_finetune(trial: Trial) -> bool:
+    """Whether the trial fine-tunes a pretrained policy (``csql finetune``) rather than training (``csql train``)."""
+    return trial_init(trial) not in (None, SCRATCH)
+
+
+def learner_overrides(trial: Trial) -> list[str]:
+    """The trial's ``--set`` strings for the library call: the sweep's ``--set``, then its grid values but the init."""
+    return [*trial.sets, *(f"{k}={v}" for k, v in trial.setting if k != INIT)]
 
 
 @dataclass
@@ -101,7 +135,7 @@ def options_from_toml(path: Path) -> dict:
         key = raw.replace("-", "_")
         if key not in OPTION_KEYS:
             raise CsqlError(f"--config {path}: unknown key {raw!r}; keys are {', '.join(OPTION_KEYS)}")
-        if key in ("task", "algo", "seeds"):
+        if key in ("task", "algo", "seeds", "init"):
             out[key] = ",".join(_text(v, key) for v in value) if isinstance(value, list) else _text(value, key)
         elif key in ("grid", "set"):
             out[key] = _table(value, key, path)
@@ -150,6 +184,17 @@ def merge_options(flags: dict, file: dict | None) -> SweepOptions:
 
 
 # --------------------------------------------------------------------------- checks
+def _registry_path(opts: SweepOptions) -> Path:
+    """Where the trials' entries go, and where ``--init`` names are looked up: ``--registry``, else OUT/registry."""
+    if opts.registry:
+        return Path(opts.registry).expanduser().absolute()
+    if not opts.out or not opts.out.strip():
+        raise CsqlError("--out DIR is required (the sweep's folder, or a URI Ray's storage accepts)")
+    if is_uri(opts.out):
+        raise CsqlError(f"--out {opts.out} is a URI; give --registry DIR (a folder every node can write to)")
+    return Path(opts.out.removeprefix("file://")).expanduser().absolute() / "registry"
+
+
 def _check_places(opts: SweepOptions) -> tuple[str, str]:
     from composable_sql.cli.checks import check_registry_root, check_writable
 
@@ -203,7 +248,8 @@ def _check_fields(algos: list[str], keys: list[tuple[str, str]]) -> None:
 
 
 def check_trial(trial: Trial):
-    """(spec, algo, cfg, tcfg) of one trial, from ``prepare``; a refusal names the trial."""
+    """(spec, algo, cfg, tcfg) of one training trial (a scratch one included), from ``prepare``; a refusal names the
+    trial. Fine-tuning trials: :func:`check_finetune`."""
     from composable_sql.algos import build_configs, get_algo, prepare
     from composable_sql.tasks import get_task
 
@@ -215,10 +261,91 @@ def check_trial(trial: Trial):
             _, tcfg = build_configs(spec, get_algo("sql"), trial.steps, trial.seed, None, list(trial.sets))
             return spec, None, None, tcfg
         spec, algo_obj, cfg, tcfg, _ = prepare(trial.task, trial.algo, trial.steps, trial.seed, None,
-                                               trial.overrides, None, "cpu")
+                                               learner_overrides(trial), None, "cpu")
         return spec, algo_obj, cfg, tcfg
     except CsqlError as e:
         raise CsqlError(f"trial {trial.key}: {e}") from None
+
+
+def check_finetune(trial: Trial, registry: str, loop: dict | None = None):
+    """The ``FinetunePlan`` of a fine-tuning trial: ``plan_finetune`` as ``csql finetune --init REF`` calls it (the
+    schedule at its defaults: alpha from the init's to 0.001 over half the run's updates), the init looked up in
+    ``registry``; ``loop``: loop values under the trial's ``--set`` ones. A refusal names the trial."""
+    from composable_sql.finetune import plan_finetune
+
+    try:
+        return plan_finetune(trial_init(trial), trial.task, trial.steps, trial.seed, overrides=learner_overrides(trial),
+                             train_overrides=loop, device="cpu", registry=registry)
+    except CsqlError as e:
+        raise CsqlError(f"trial {trial.key}: {e}") from None
+
+
+def resolve_init(text: str, registry: Path) -> str:
+    """An ``--init`` value as the trials take it: ``scratch``; a policy folder or ``.pt`` file as its absolute path;
+    a registry ``name`` or ``name@v`` of ``registry`` as ``name@version``. Anything else is refused in one line."""
+    from composable_sql.registry import Registry, is_ref, parse_ref
+
+    if text == SCRATCH:
+        return text
+    path = Path(text).expanduser()
+    if path.is_dir() or path.is_file():
+        return str(path.absolute())
+    if path.suffix == ".pt":
+        raise CsqlError(f"--init {text}: no .pt file there")
+    if not is_ref(text):
+        raise CsqlError(f"--init {text}: no policy folder there, and not a registry entry name")
+    name = parse_ref(text)[0]
+    reg = Registry(registry)
+    if not reg.versions(name):
+        raise CsqlError(f"--init {text}: no policy folder or .pt file there, and no entry {name!r} in the sweep's "
+                        f"registry {registry} (give --registry, the registry that holds it)")
+    try:
+        folder = reg.resolve(text)
+    except CsqlError as e:
+        raise CsqlError(f"--init {text}: {e}") from None
+    return f"{name}@{int(folder.name)}"
+
+
+def _item_key(item: str) -> str:
+    return str(item).partition("=")[0].strip().replace("-", "_")
+
+
+def _check_inits(opts: SweepOptions, algos: list[str]) -> list[str]:
+    """The resolved ``--init`` values (empty: a training sweep); ``init`` as a --grid or --set key is refused."""
+    for flag, items in (("--grid", opts.grid), ("--set", opts.set)):
+        for item in items:
+            if _item_key(item) == INIT:
+                raise CsqlError(f"{flag} init: give the inits with --init A,B (its own flag; scratch: from fresh "
+                                "networks)")
+    if opts.init is None:
+        return []
+    if algos != [FINETUNE_ALGO]:
+        raise CsqlError(f"--init fine-tunes with soft Q-learning, as csql finetune does: --algo must be "
+                        f"{FINETUNE_ALGO} (got {','.join(algos)})")
+    for flag, items in (("--grid", opts.grid), ("--set", opts.set)):
+        for item in items:
+            key = _item_key(item)
+            if key == "hidden":
+                raise CsqlError(f"{flag} hidden: a fine-tuning trial's networks come from its init and cannot be "
+                                "resized")
+            if key == "alpha":
+                raise CsqlError(f"{flag} alpha: a fine-tuning trial's alpha starts at its init's and anneals to "
+                                "0.001 over half the run (csql finetune's schedule)")
+    registry = _registry_path(opts)
+    inits = [resolve_init(x, registry) for x in parse_list(opts.init, "--init")]
+    dup = next((x for i, x in enumerate(inits) if x in inits[:i]), None)
+    if dup is not None:
+        raise CsqlError(f"--init {opts.init}: {dup} is given twice")
+    return inits
+
+
+def _note_no_updates(notes: list[str], trial: Trial, tcfg) -> None:
+    """A warning (once per setting and task) when the trial's run ends before its first gradient update."""
+    if tcfg.steps <= tcfg.learning_starts:
+        note = (f"warning: {trial.label} on {trial.task}: steps {tcfg.steps} <= learning_starts "
+                f"{tcfg.learning_starts}: no gradient update will happen")
+        if note not in notes:
+            notes.append(note)
 
 
 def build_plan(opts: SweepOptions) -> SweepPlan:
@@ -239,27 +366,33 @@ def build_plan(opts: SweepOptions) -> SweepPlan:
             check_peer(algo)
         else:
             get_algo(algo)
+    inits = _check_inits(opts, algos)
     axes = parse_grid(opts.grid, list_fields(algos))
     sets = parse_sets(opts.set, {k for k, _ in axes})
     _check_fields(algos, [*(("--grid", k) for k, _ in axes), *(("--set", s.split("=", 1)[0].strip().replace(
         "-", "_")) for s in sets)])
-    trials = expand(tasks, algos, seeds, axes, sets, opts.steps)
+    trials = expand(tasks, algos, seeds, [*([(INIT, inits)] if inits else []), *axes], sets, opts.steps)
     notes = []
+    checked: dict[tuple[str, str], object] = {}
     for trial in trials:
+        if is_finetune(trial):
+            if (trial.task, trial.label) not in checked:  # the init is loaded once per task and setting
+                checked[trial.task, trial.label] = check_finetune(trial, str(_registry_path(opts))).tcfg
+            _note_no_updates(notes, trial, checked[trial.task, trial.label])
+            continue
         _, algo_obj, _, tcfg = check_trial(trial)
-        if algo_obj is not None and algo_obj.replay and tcfg.steps <= tcfg.learning_starts:
-            note = (f"warning: {trial.label} on {trial.task}: steps {tcfg.steps} <= learning_starts "
-                    f"{tcfg.learning_starts}: no gradient update will happen")
-            if note not in notes:
-                notes.append(note)
+        if algo_obj is not None and algo_obj.replay:
+            _note_no_updates(notes, trial, tcfg)
     if any(a in PEER_ALGOS for a in algos) and (axes or sets):
         notes.append(f"note: {', '.join(a for a in algos if a in PEER_ALGOS)} trials run with their own defaults; "
                      "--grid and the learner's --set fields apply to ours only (the peers are evaluated at the same "
                      "steps and episodes: eval_every, eval_episodes)")
     packaged = [t for t in tasks if getattr(get_task(t), "default_prefill", None)]
-    if opts.prefill and packaged:
-        notes.append(f"note: trials of ours on {', '.join(packaged)} start with the task's packaged replay pre-fill, "
-                     "as csql train does (--no-prefill: an empty replay)")
+    if opts.prefill and packaged and (not inits or SCRATCH in inits):
+        who = "scratch trials" if inits else "trials of ours"
+        notes.append(f"note: {who} on {', '.join(packaged)} start with the task's packaged replay pre-fill, "
+                     "as csql train does (--no-prefill: an empty replay)" +
+                     ("; fine-tuning trials start with an empty replay, as csql finetune does" if inits else ""))
     out, registry = _check_places(opts)
     mujoco_gl = opts.mujoco_gl or os.environ.get("MUJOCO_GL") or "egl"
     return SweepPlan(trials, out, registry, opts.cpus, opts.threads_per_trial, opts.address, opts.max_failures,

@@ -1,9 +1,10 @@
-"""One sweep trial inside Ray Tune: an ordinary ``train_on_task`` run, reported and checkpointed as it goes.
+"""One sweep trial inside Ray Tune: an ordinary training or fine-tuning run, reported and checkpointed as it goes.
 
 The trainable (``run_trial``) sets torch's threads and ``MUJOCO_GL``, then calls ``composable_sql.algos.train_on_task``
-exactly as ``csql train`` does, with the project's own exact checkpoint file. Its ``progress`` hook sees each
-checkpoint the loop writes (every ``eval_every`` steps unless ``--set checkpoint_every`` says otherwise): the
-evaluation rows the checkpoint holds are sent with ``tune.report``, the last one with the checkpoint as a
+exactly as ``csql train`` does (a fine-tuning trial, ``--init REF``: ``finetune.plan_finetune`` and ``run_finetune``
+exactly as ``csql finetune --init REF`` does), with the project's own exact checkpoint file. Its ``progress`` hook
+sees each checkpoint the loop writes (every ``eval_every`` steps unless ``--set checkpoint_every`` says otherwise):
+the evaluation rows the checkpoint holds are sent with ``tune.report``, the last one with the checkpoint as a
 ``tune.Checkpoint``, so a trial that dies resumes from there (``tune.get_checkpoint``) and, the loop's resume
 being exact, ends with the same parameters. The trained policy is saved into the registry under the trial's
 own entry name; a trial whose entry this sweep already saved (its driver died just after) is not trained again.
@@ -130,14 +131,17 @@ def finished_entry(registry: str, trial: Trial, sweep_id: str):
     return None
 
 
-def save_trial_entry(registry: str, trial: Trial, out, sweep: dict, prefill: dict | None = None):
+def save_trial_entry(registry: str, trial: Trial, out, sweep: dict, prefill: dict | None = None,
+                     card: dict | None = None):
     """Save a trained ``TrainOutput`` as the trial's registry entry (the card says which sweep and trial, and, as
-    ``csql train``'s does, where a pre-fill came from)."""
+    ``csql train``'s does, where a pre-fill came from). ``card``: the card to mark (a fine-tuning trial's
+    ``finetuned`` card); None: ``csql train``'s card of ``out``."""
     from composable_sql.cards import trained_card
     from composable_sql.registry import Registry
     from composable_sql.tasks import get_task, make_env
 
-    card = trained_card(get_task(trial.task), make_env(trial.task), out, trial.algo, sweep.get("command", ""))
+    if card is None:
+        card = trained_card(get_task(trial.task), make_env(trial.task), out, trial.algo, sweep.get("command", ""))
     if prefill is not None:
         card["prefill"] = prefill
     card["sweep"] = {"id": sweep["id"], "trial": trial.key, "setting": trial.label, "grid": dict(trial.setting)}
@@ -175,11 +179,16 @@ def run_trial(config: dict) -> None:
     """The Ray Tune function trainable of a sweep: ``config = {"trial": Trial dict, "sweep": shared settings}``."""
     trial, sweep = Trial.from_dict(config["trial"]), config["sweep"]
     apply_trial_env(sweep["threads"], sweep["mujoco_gl"])
-    from composable_sql.sweep_plan import check_trial
+    from composable_sql.sweep_plan import check_finetune, check_trial, is_finetune
 
     t0 = time.perf_counter()
-    _, algo_obj, cfg, tcfg = check_trial(trial)
     log = sweep.get("log")
+    if is_finetune(trial):
+        plan = check_finetune(trial, sweep["registry"])
+        if not _found_saved(trial, sweep, log, plan.tcfg.steps):
+            _finetune(trial, sweep, plan, log, t0)
+        return
+    _, algo_obj, cfg, tcfg = check_trial(trial)
     if trial.algo in PEER_ALGOS:
         from composable_sql.sweep_peers import run_peer
 
@@ -189,13 +198,20 @@ def run_trial(config: dict) -> None:
         _final(run_record(trial, run["curve"], None, time.perf_counter() - t0, 0, tcfg.steps))
         log_event(log, trial, "end", step=tcfg.steps)
         return
+    if not _found_saved(trial, sweep, log, tcfg.steps):
+        _train(trial, sweep, algo_obj, cfg, tcfg, log, t0)
+
+
+def _found_saved(trial: Trial, sweep: dict, log: str | None, steps: int) -> bool:
+    """Whether an attempt whose end the driver did not see has saved the trial's entry already; if so, its final
+    report is sent from the entry's card (``resumed_from_step`` -1)."""
     done = finished_entry(sweep["registry"], trial, sweep["id"])
-    if done is not None:  # trained and saved by an attempt whose end the driver did not see
-        ref, card = done
-        log_event(log, trial, "skip", step=card.get("train_steps"), entry=ref)
-        _final(run_record(trial, card.get("curve") or [], ref, card.get("train_wall_s") or 0.0, -1, tcfg.steps))
-        return
-    _train(trial, sweep, algo_obj, cfg, tcfg, log, t0)
+    if done is None:
+        return False
+    ref, card = done
+    log_event(log, trial, "skip", step=card.get("train_steps"), entry=ref)
+    _final(run_record(trial, card.get("curve") or [], ref, card.get("train_wall_s") or 0.0, -1, steps))
+    return True
 
 
 def packaged_prefill(trial: Trial, algo_obj, cfg) -> tuple[dict | None, dict | None]:
@@ -210,12 +226,40 @@ def packaged_prefill(trial: Trial, algo_obj, cfg) -> tuple[dict | None, dict | N
     return got if got is not None else (None, None)
 
 
+def _checkpoint_at_evaluations(trial: Trial) -> bool:
+    """A checkpoint at every evaluation (each reported row comes with one), unless the sweep sets checkpoint_every."""
+    from composable_sql.sweep_plan import learner_overrides
+
+    return "checkpoint_every" not in {s.split("=", 1)[0].strip().replace("-", "_") for s in learner_overrides(trial)}
+
+
+def _finetune(trial: Trial, sweep: dict, plan, log: str | None, t0: float) -> None:
+    """``run_finetune(plan)`` as ``csql finetune`` runs it, checkpointed and reported; saves its ``finetuned`` entry."""
+    from dataclasses import replace
+
+    from composable_sql.finetune import finetuned_card, run_finetune
+
+    if _checkpoint_at_evaluations(trial):
+        plan.tcfg = replace(plan.tcfg, checkpoint_every=plan.tcfg.eval_every)
+    with tempfile.TemporaryDirectory(prefix="csql-trial-") as work:
+        ck = Path(work) / CHECKPOINT_FILE
+        start = restore_checkpoint(ck)
+        log_event(log, trial, "start", step=start)
+        reporter = TuneReporter(ck, plan.tcfg, trial, log, start)
+        out = run_finetune(plan, reporter, ck, ck if start else None)
+        reporter(out.result.steps)  # any rows after the last checkpoint the hook saw
+        card = finetuned_card(plan, out, sweep.get("command", ""))
+        entry = save_trial_entry(sweep["registry"], trial, out, sweep, card=card)
+        log_event(log, trial, "end", step=out.result.steps, entry=entry.ref)
+        _final(run_record(trial, out.result.curve, entry.ref, time.perf_counter() - t0, start, out.result.steps,
+                          out.result.wall_s))
+
+
 def _train(trial: Trial, sweep: dict, algo_obj, cfg, tcfg, log: str | None, t0: float) -> None:
     from composable_sql.algos import train_on_task
+    from composable_sql.sweep_plan import learner_overrides
 
-    loop_keys = {s.split("=", 1)[0].strip().replace("-", "_") for s in trial.overrides}
-    # a checkpoint at every evaluation (unless the sweep sets checkpoint_every): each row comes with one
-    extra = {} if "checkpoint_every" in loop_keys else {"checkpoint_every": tcfg.eval_every}
+    extra = {"checkpoint_every": tcfg.eval_every} if _checkpoint_at_evaluations(trial) else {}
     with tempfile.TemporaryDirectory(prefix="csql-trial-") as work:
         ck = Path(work) / CHECKPOINT_FILE
         start = restore_checkpoint(ck) if algo_obj.replay else 0
@@ -232,8 +276,8 @@ def _train(trial: Trial, sweep: dict, algo_obj, cfg, tcfg, log: str | None, t0: 
             rows, record = packaged_prefill(trial, algo_obj, cfg)
         if record is not None:  # a resumed run's replay holds the rows; its checkpoint names their source
             kwargs.update(prefill=None if start else rows, prefill_record=record)
-        out = train_on_task(trial.task, trial.algo, trial.steps, trial.seed, None, trial.overrides, extra or None,
-                            "cpu", **kwargs)
+        out = train_on_task(trial.task, trial.algo, trial.steps, trial.seed, None, learner_overrides(trial),
+                            extra or None, "cpu", **kwargs)
         if reporter is not None:
             reporter(out.result.steps)  # any rows after the last checkpoint the hook saw
         else:

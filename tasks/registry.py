@@ -102,6 +102,22 @@ def _combined(name: str) -> TaskSpec | None:
 
 register_resolver(_combined)
 
+COMBINED_ID = "csql/combined"
+"""The gymnasium id of every combined task: ``gymnasium.make("csql/combined", tasks="a+b")`` (an id cannot hold '+':
+gymnasium's ``ENV_ID_RE`` allows letters, digits, ``_``, ``:``, ``.`` and ``-`` only)."""
+
+
+def make_combined(tasks: str = "", **kwargs: Any) -> gym.Env:
+    """``gymnasium.make(COMBINED_ID, tasks="a+b[+c...]")``: the combined task with its time limit (``make_env``)."""
+    if not isinstance(tasks, str) or "+" not in tasks:
+        raise CsqlError(f'gymnasium.make("{COMBINED_ID}", tasks="a+b"): tasks names two or more tasks joined by "+" '
+                        f"(got {tasks!r}); a single task is csql/<name>")
+    return make_env(tasks, **kwargs)
+
+
+if COMBINED_ID not in gym.registry:  # no max_episode_steps: make_env's TimeLimit has each combination's horizon
+    gym.register(COMBINED_ID, entry_point=make_combined)
+
 
 def make_env(name: str, **kwargs: Any) -> gym.Env:
     """The task's env with its time limit (truncated=True at the horizon)."""

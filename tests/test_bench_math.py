@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.explore_paths import direction_concentration
-from bench.finetune import check_sets, curve_stats, parse_tasks, read_partial, summarize
+from bench.finetune import curve_stats, parse_tasks
 
 
 def test_concentration_is_one_for_a_single_direction_and_near_zero_for_opposite_pairs():
@@ -28,34 +28,6 @@ def test_curve_stats_first_hit_final_and_auc():
     assert curve_stats([{"step": 1000, "success_rate": 0.79}])["steps_to_threshold"] is None
 
 
-def test_summarize_censors_misses_at_the_budget_and_checks_the_half_rule():
-    def run(init, seed, hit):
-        return {"task": "t", "init": init, "seed": seed, "steps_to_threshold": hit, "final_success": 1.0, "auc": 0.5}
-
-    runs = [run("maxent", 0, 1000), run("maxent", 1, 2000), run("scratch", 0, None), run("scratch", 1, 4000)]
-    s = summarize(runs, {"t": 6000})["t"]
-    assert s["scratch"]["steps_to_threshold_mean_censored"] == 5000  # (6000 + 4000) / 2
-    assert s["maxent"]["steps_to_threshold_mean_censored"] == 1500
-    assert s["maxent_at_most_half_of_scratch"] is True
-    runs[1] = run("maxent", 1, None)  # one MaxEnt seed that never got there fails the rule
-    assert summarize(runs, {"t": 6000})["t"]["maxent_at_most_half_of_scratch"] is False
-
-
-def test_read_partial_keeps_the_last_row_per_run_and_per_pretrained_policy(tmp_path):
-    import json
-
-    rows = [{"pretrained": {"family": "f", "algo": "sql", "path": "a"}},
-            {"task": "t", "init": "maxent", "seed": 0, "auc": 0.1},
-            {"task": "t", "init": "maxent", "seed": 0, "auc": 0.7},
-            {"task": "t", "init": "scratch", "seed": 0, "auc": 0.2},
-            {"pretrained": {"family": "f", "algo": "sql", "path": "b"}}]
-    path = tmp_path / "x.partial.jsonl"
-    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n\n")
-    pre, runs = read_partial(str(path))
-    assert [p["path"] for p in pre] == ["b"]
-    assert sorted((r["init"], r["auc"]) for r in runs) == [("maxent", 0.7), ("scratch", 0.2)]
-
-
 def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
     assert parse_tasks(["metaworld=mw/drawer-close-v3, mw/push-v3,mw/drawer-close-v3"], ["metaworld"]) == \
         {"metaworld": ("mw/drawer-close-v3", "mw/push-v3")}
@@ -71,168 +43,57 @@ def test_finetune_tasks_option_parses_and_refuses_bad_families_and_tasks():
         parse_tasks(["metaworld=mw/push-v3", "metaworld=mw/reach-v3"], ["metaworld"])
 
 
-def test_finetune_bench_refuses_an_unknown_family_before_anything_runs(monkeypatch, tmp_path):
-    import bench.finetune as ft
-
-    monkeypatch.setattr("sys.argv", ["finetune.py", "--families", "metaworld,nope", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="unknown family 'nope'; known: "):
-        ft.main()
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_manipulation_sql_variants_are_valid_configs_of_our_learner():
-    from bench.manipulation import SQL_VARIANTS
-    from composable_sql.algos import prepare
-
-    _, _, cfg, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql-h256"])
-    assert cfg.hidden == (256, 256) and cfg.batch_size == 256
-    _, _, default, _, _ = prepare("reach-left", "sql", overrides=SQL_VARIANTS["sql"])
-    assert default.hidden != cfg.hidden
-    _, _, big, _, _ = prepare("mw/reach-v3", "sql", overrides=SQL_VARIANTS["sql-h256"])
-    assert big.hidden == (256, 256) and big.target_tau == 0.005  # task defaults kept
-    for sets in SQL_VARIANTS.values():  # every variant is a valid --set list (none names a removed option)
-        prepare("mw/reach-v3", "sql", overrides=sets)
-
-
-def test_manipulation_both_modes_and_greedy_add_their_evaluations_to_every_point(monkeypatch):
-    import bench.manipulation as bm
-    from tests.helpers import TINY_SQL
-
-    # a tiny variant that acts with its sampler and updates from step 10, so the second evaluation
-    # would show in the sampled numbers if it touched the learner's noise or networks
-    monkeypatch.setitem(bm.SQL_VARIANTS, "tiny", [*TINY_SQL, "warmup_steps=10", "learning_starts=10"])
-    row = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny", both_modes=True, greedy=8)
-    assert [c["step"] for c in row["curve"]] == [30, 60]
-    assert all(c["other_mode"] == "deterministic" and 0 <= c["other_success_rate"] <= 1 for c in row["curve"])
-    assert all(c["greedy_n"] == 8 and 0 <= c["greedy_success_rate"] <= 1 for c in row["curve"])
-    plain = bm.run_ours("multigoal", 0, [30, 60], 2, 1, "tiny")
-    assert "other_success_rate" not in plain["curve"][0] and "greedy_success_rate" not in plain["curve"][0]
-    # the extra evaluations leave training alone: the sampled-mode numbers are the same
-    assert [c["mean_return"] for c in plain["curve"]] == [c["mean_return"] for c in row["curve"]]
-    # and they are other evaluations: xi = 0 and best-of-8 act differently from the sampled policy
-    sampled, xi0 = ([c[k] for c in row["curve"]] for k in ("mean_return", "other_mean_return"))
-    assert xi0 != sampled
-    assert [c["greedy_mean_return"] for c in row["curve"]] not in (sampled, xi0)
-    table = bm.summary([row])["multigoal"]["tiny"]
-    assert table["other_mode"] == "deterministic" and len(table["other_success_mean"]) == 2
-    assert table["greedy_n"] == 8 and len(table["greedy_return_mean"]) == 2
-    assert "other_mode" not in bm.summary([plain])["multigoal"]["tiny"]
-    assert "greedy_n" not in bm.summary([plain])["multigoal"]["tiny"]
-
-
-def test_manipulation_variants_parse_and_bad_specs_are_refused():
-    import bench.manipulation as bm
-
-    got = bm.parse_variants(["sql-a1:alpha=1.0", "sql-n3: alpha=1.0; n_step=3 ;"])
-    assert got == {"sql-a1": ["alpha=1.0"], "sql-n3": ["alpha=1.0", "n_step=3"]}
-    for bad in ["sql-a1", "sql-a1:", "sql-a1:alpha", ":alpha=1", "sql:alpha=1", "a,b:alpha=1"]:
-        with pytest.raises(ValueError, match="--variant"):
-            bm.parse_variants([bad])
-    with pytest.raises(ValueError, match="taken"):
-        bm.parse_variants(["x:alpha=1", "x:alpha=2"])
-
-
-def test_manipulation_a_bad_variant_setting_stops_before_any_run(monkeypatch, capsys):
-    import sys
-
-    import bench.manipulation as bm
-
-    monkeypatch.setattr(sys, "argv", ["manipulation.py", "--tasks", "multigoal", "--variant", "x:alpha=-1",
-                                      "--learners", "x", "--name", "never_written"])
-    with pytest.raises(SystemExit) as e:
-        bm.main()
-    assert e.value.code == 2 and "--variant x: alpha must be > 0" in capsys.readouterr().err
-    assert not (bm.RESULTS / "never_written.partial.jsonl").exists()
-
-
-def test_manipulation_merge_selects_relabels_and_refuses_a_seed_twice(monkeypatch, tmp_path):
-    import json
-
-    import bench.manipulation as bm
-
-    def row(learner: str, seed: int, success: float) -> dict:
-        return {"learner": learner, "task": "t", "seed": seed,
-                "curve": [{"step": 10, "success_rate": success, "mean_return": 1.0, "train_wall_s": 2.0}]}
-
-    monkeypatch.setattr(bm, "RESULTS", tmp_path)
-    monkeypatch.setattr(bm, "plot", lambda runs, path: None)
-    monkeypatch.setattr(bm, "write_json", lambda name, payload: (tmp_path / f"{name}.json").write_text(
-        json.dumps(payload)) and tmp_path / f"{name}.json")
-    base = {"command": "c", "machine": {}, "wall_s": 1.0, "config": {}}
-    (tmp_path / "a.json").write_text(json.dumps({**base, "runs": [row("sql-x", 0, 1.0), row("sac", 0, 0.0),
-                                                                  row("sql", 0, 0.9)]}))
-    (tmp_path / "b.json").write_text(json.dumps({**base, "runs": [row("sql", 1, 0.0), row("sac", 1, 1.0)]}))
-    assert bm.parse_part("a:sql-x=sql+sac") == ("a", {"sql-x": "sql", "sac": "sac"})
-    assert bm.parse_part("a") == ("a", None)
-    bm.merge(["a:sql-x=sql+sac", "b"], "m")
-    out = json.loads((tmp_path / "m.json").read_text())
-    assert sorted((r["learner"], r["seed"]) for r in out["runs"]) == [("sac", 0), ("sac", 1), ("sql", 0), ("sql", 1)]
-    assert out["summary"]["t"]["sql"]["success_mean"] == [0.5]  # sql-x's 1.0 and b's 0.0; a's own sql dropped
-    with pytest.raises(SystemExit, match="sql on t seed 0 twice"):
-        bm.merge(["a", "a:sql-x=sql"], "m2")
-    with pytest.raises(SystemExit, match="has no runs of sqlx"):
-        bm.merge(["a:sqlx=sql"], "m2")
-    later = row("sql", 2, 1.0)
-    later["curve"][0]["step"] = 20
-    (tmp_path / "c.json").write_text(json.dumps({**base, "runs": [later]}))
-    with pytest.raises(SystemExit, match="other evaluation points"):
-        bm.merge(["b", "c"], "m2")
-    assert not (tmp_path / "m2.json").exists()
-
-
-def test_manipulation_merge_takes_a_merged_part_and_names_a_missing_one(monkeypatch, tmp_path):
-    import json
-
-    import bench.manipulation as bm
-
-    run = {"learner": "sql", "task": "t", "seed": 0,
-           "curve": [{"step": 10, "success_rate": 1.0, "mean_return": 1.0, "train_wall_s": 2.0}]}
-    monkeypatch.setattr(bm, "RESULTS", tmp_path)
-    monkeypatch.setattr(bm, "plot", lambda runs, path: None)
-    monkeypatch.setattr(bm, "write_json", lambda name, payload: (tmp_path / f"{name}.json").write_text(
-        json.dumps(payload)) and tmp_path / f"{name}.json")
-    # a merged file has no machine / wall_s / config of its own, only where its parts came from
-    (tmp_path / "m.json").write_text(json.dumps({"command": "c", "merged_from": [{"name": "x"}], "runs": [run]}))
-    (tmp_path / "p.partial.jsonl").write_text(json.dumps({**run, "seed": 1}) + "\n")
-    bm.merge(["m", "p.partial"], "out")
-    out = json.loads((tmp_path / "out.json").read_text())
-    assert out["merged_from"][0]["merged_from"] == [{"name": "x"}] and len(out["runs"]) == 2
-    with pytest.raises(SystemExit, match="no .*nope.json"):
-        bm.merge(["m", "nope"], "out2")
-    with pytest.raises(SystemExit, match="NAME.partial for"):
-        bm.merge(["p.partial.jsonl"], "out2")
-    assert not (tmp_path / "out2.json").exists()
-
-
-def test_swimmer_merge_refuses_a_repeated_seed_and_other_settings(monkeypatch, tmp_path):
-    import json
-
+def test_swimmer_crossing_steps_come_from_the_path_and_the_evaluation_curve():
     import bench.swimmer as bs
 
-    cfg = {"steps": 100, "eval_every": 50, "sql_alpha": 0.03, "final_episodes": 5, "reward": "r"}
-    monkeypatch.setattr(bs, "RESULTS", tmp_path)
-    (tmp_path / "a.json").write_text(json.dumps({"config": cfg, "runs": [{"algo": "sql", "seed": 1},
-                                                                         {"algo": "ddpg", "seed": 0}]}))
-    (tmp_path / "b.json").write_text(json.dumps({"config": cfg, "runs": [{"algo": "sql", "seed": 0}]}))
-    other = {"config": {**cfg, "steps": 200}, "runs": [{"algo": "sql", "seed": 5}]}
-    (tmp_path / "c.json").write_text(json.dumps(other))
-    runs, sources = bs.merged_runs(["a", "b"])
-    assert [(r["seed"], r["algo"]) for r in runs] == [(0, "ddpg"), (0, "sql"), (1, "sql")] and len(sources) == 2
-    with pytest.raises(ValueError, match="sql seed 1 is in more than one"):
-        bs.merged_runs(["a", "a"])
-    with pytest.raises(ValueError, match="c has steps=200, a 100"):
-        bs.merged_runs(["a", "c"])
-    with pytest.raises(ValueError, match="no .*d.json"):
-        bs.merged_runs(["a", "d"])
+    assert bs.first_crossing_step(np.array([0.0, 1.0, 1.5, 2.0, 1.0]), 1.5) == 2  # x_2 first reaches the line
+    assert bs.first_crossing_step(np.array([1.6, 1.0, 1.4]), 1.5) is None  # the reset state is not a step
+    curve = [{"step": 100, "crossed_fraction": 0.0}, {"step": 200, "crossed_fraction": 0.2},
+             {"step": 300, "crossed_fraction": 0.0}]
+    assert bs.first_crossed_eval_step(curve) == 200
+    assert bs.first_crossed_eval_step(curve[:1]) is None
 
 
-def test_finetune_bench_refuses_a_bad_set_before_any_run():
-    check_sets([], ["reach-right"])
-    check_sets(["reward_center=0.001"], ["reach-right"])
-    for bad, why in (("reward_center=-1", "reward_center=-1.0: must be in"), ("no_such=1", "no_such"),
-                     ("hidden=64,64", "--set hidden: the networks come from the init")):
-        with pytest.raises(SystemExit, match=why):
-            check_sets([bad], ["reach-right"])
+def test_swimmer_summary_is_over_seeds_of_each_algo():
+    import bench.swimmer as bs
+
+    rows = [{"algo": "sql", "seed": s, "direction": d, "crossed": c, "mean_final_x_displacement": x,
+             "first_crossed_eval_step": None} for s, d, c, x in
+            ((0, "forward", True, 2.0), (1, "backward", False, -1.0), (2, "forward", False, 0.5))]
+    out = bs.summarize(rows)["sql"]
+    assert out["forward"]["mean"] == pytest.approx(2 / 3) and out["crossed"]["mean"] == pytest.approx(1 / 3)
+    assert out["forward_and_crossed"]["n"] == 3 and out["forward_and_crossed"]["mean"] == pytest.approx(1 / 3)
+    assert out["mean_final_x_displacement"]["mean"] == pytest.approx(0.5)
+    assert out["mean_final_x_displacement"]["ci_low"] >= -1.0 and out["mean_final_x_displacement"]["ci_high"] <= 2.0
+
+
+def test_multigoal_report_reads_the_first_evaluation_with_all_four_goals():
+    import bench.multigoal as mg
+
+    curve = [{"step": s, "train_wall_s": w, "goals_reached": g, "success_rate": 0.5, "mean_return": 1.0,
+              "goal_counts": {"+x": g}} for s, w, g in ((500, 1.0, 2), (1000, 2.04, 4), (1500, 3.0, 3))]
+    run = {"key": "k", "algo": "sql", "seed": 0, "entry": "e@1", "curve": curve}
+    row = mg.analyse_run(run)
+    assert row["first_step_all_four"] == 1000 and row["first_train_wall_s_all_four"] == 2.0
+    assert row["goals_reached"] == 3 and row["goal_counts"] == {"+x": 3}
+    never = mg.analyse_run({**run, "seed": 1, "curve": curve[:1]})
+    assert never["first_step_all_four"] is None
+    out = mg.summarize([row, never])["sql"]
+    assert out["seeds_all_four_goals"] == 0 and out["first_step_all_four_per_seed"] == [1000, None]
+    assert out["first_step_all_four_reached_seeds"]["n"] == 1  # over the seeds that reached all four
+    assert mg.summarize([never])["sql"]["first_step_all_four_reached_seeds"] is None
+
+
+def test_explore_paths_labels_and_summary_per_setting():
+    import bench.explore_paths as ep
+
+    assert ep.policy_label({"algo": "sql", "grid": {"alpha": "1.0"}}) == "SQL alpha=1"
+    assert ep.policy_label({"algo": "ddpg", "grid": {}}) == "DDPG"
+    rows = [{"label": "DDPG", "seed": s, "concentration_R": r, "mean_final_distance": 0.5, "mean_return": 10.0}
+            for s, r in ((0, 0.9), (1, 0.7))]
+    out = ep.summarize(rows)["DDPG"]
+    assert out["concentration_R"]["mean"] == pytest.approx(0.8) and out["concentration_R_per_seed"] == [0.9, 0.7]
+    assert out["seeds"] == [0, 1] and out["mean_return"]["n"] == 2
 
 
 def test_compose_arm_summary_is_over_seeds_with_scipys_bootstrap_and_iqm():
@@ -255,3 +116,45 @@ def test_compose_arm_summary_is_over_seeds_with_scipys_bootstrap_and_iqm():
     assert out["seeds_below_0.90"] == int((rates < 0.9).sum()) and out["greedy"] == 64
     assert out["goal_met"] == bool(rates.mean() >= 0.9)
     assert ca.summarize(seeds)["wall_s_mean"]["four used-by commands"] == 40.0
+
+
+def test_finetune_measures_censor_misses_at_the_budget_and_check_the_half_rule():
+    from bench.finetune import measures
+
+    def run(init, seed, hit):
+        curve = [{"step": s, "success_rate": 1.0 if hit is not None and s >= hit else 0.0}
+                 for s in range(1000, 7000, 1000)]
+        return {"task": "t", "setting": f"sql init={init}", "grid": {"init": init}, "seed": seed, "steps": 6000,
+                "curve": curve}
+
+    names = {"pre@1": "maxent", "scratch": "scratch"}
+    runs = [run("pre@1", 0, 1000), run("pre@1", 1, 2000), run("scratch", 0, None), run("scratch", 1, 4000)]
+    m = measures(runs, names, 500)["t"]
+    assert m["scratch"]["steps_to_threshold"] == [None, 4000] and m["scratch"]["reached_threshold"] == 1
+    assert m["scratch"]["steps_to_threshold_censored"]["mean"] == 5000  # (6000 + 4000) / 2
+    assert m["maxent"]["steps_to_threshold_censored"]["mean"] == 1500
+    assert m["maxent"]["auc"]["mean"] == pytest.approx((1.0 + 5 / 6) / 2)
+    assert m["maxent_at_most_half_of_scratch"] is True
+    runs[1] = run("pre@1", 1, None)  # one MaxEnt seed that never got there fails the rule
+    assert measures(runs, names, 500)["t"]["maxent_at_most_half_of_scratch"] is False
+
+
+def test_finetune_bench_refuses_an_unknown_family_before_anything_runs(monkeypatch, tmp_path):
+    import bench.finetune as ft
+
+    monkeypatch.setattr("sys.argv", ["finetune.py", "--families", "metaworld,nope", "--work", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown family 'nope'; known: "):
+        ft.main()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_finetune_bench_refuses_a_bad_set_before_any_run(monkeypatch, tmp_path):
+    import bench.finetune as ft
+
+    for bad, why in (("reward_center=-1", "reward_center=-1.0: must be in"), ("no_such=1", "no_such"),
+                     ("hidden=64,64", "--set hidden: a fine-tuning trial's networks come from its init")):
+        monkeypatch.setattr("sys.argv", ["finetune.py", "--families", "robosuite", "--set", bad,
+                                         "--work", str(tmp_path / "w")])
+        with pytest.raises(SystemExit, match=why):
+            ft.main()  # before the pretraining sweep: nothing is written
+        assert not (tmp_path / "w").exists()

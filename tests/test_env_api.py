@@ -1,6 +1,7 @@
 """Every task is a well-behaved gymnasium env (issue 38): gymnasium's ``check_env`` with its warnings as errors,
-the first reset unseeded, on every registered task and on a combined task of every family; combined tasks under
-gymnasium's wrappers, vector envs and pickling."""
+the first reset unseeded, on every registered task (``gymnasium.make("csql/<name>")``) and on a combined task of
+every family (``gymnasium.make("csql/combined", tasks="a+b")``); combined tasks under gymnasium's wrappers, vector envs
+and pickling."""
 
 from __future__ import annotations
 
@@ -13,12 +14,12 @@ from functools import partial
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import NormalizeObservation, RecordEpisodeStatistics, TimeLimit
 
 from composable_sql.errors import CsqlError
 from composable_sql.tasks import get_task, make_env, task_names
+from composable_sql.tasks.registry import COMBINED_ID
 from tests.helpers import UNBOUNDED_WARNING
 
 CHEAP_PREFIXES = ("multigoal", "point-", "maze-")
@@ -42,10 +43,6 @@ def _cheap(name: str) -> bool:
 
 def _param(name: str, label: str | None = None):
     return pytest.param(name, id=label or name, marks=() if _cheap(name) else pytest.mark.slow)
-
-
-def _bare(name: str) -> gym.Env:
-    return get_task(name).factory()
 
 
 def _unbounded(space: gym.Space) -> bool:
@@ -85,12 +82,44 @@ def test_every_registered_task_passes_check_env_with_warnings_as_errors(name):
 
 @pytest.mark.parametrize("name", [_param(n, f) for f, n in COMBINED.items()])
 def test_a_combined_task_of_every_family_passes_check_env_with_warnings_as_errors(name):
-    env = make_env(name).unwrapped
-    # a spec, as gymnasium.make would set: check_env then asserts reset determinism and that close() is repeatable
-    env.spec = EnvSpec(id="csql/combined", entry_point=partial(_bare, name), nondeterministic=False)
+    # gymnasium ids cannot hold '+': every combined task is csql/combined, named by its tasks argument
+    env = gym.make(COMBINED_ID, tasks=name).unwrapped  # its spec set: check_env asserts reset determinism, close()
+    assert (env.spec.id, env.spec.kwargs, env.spec.nondeterministic) == (COMBINED_ID, {"tasks": name}, False)
     _check(env)
     _same_reset_twice(env)
     env.close()
+
+
+@pytest.mark.parametrize("name", [COMBINED["point"], COMBINED["maze"]])
+def test_gymnasium_make_of_a_combined_task_is_make_env_with_its_horizon(name):
+    made, ours = gym.make(COMBINED_ID, tasks=name), make_env(name)
+    horizon = get_task(name).horizon
+    assert made.spec.max_episode_steps == horizon and horizon == min(get_task(p).horizon for p in name.split("+"))
+    made.reset()  # unseeded first, as user code does
+    for env in (made, ours):
+        env.reset(seed=2)
+        env.action_space.seed(0)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        a = made.action_space.sample()
+        (obs, rew, terminated, truncated, _), (obs2, *rest) = (env.step(a) for env in (made, ours))
+        np.testing.assert_array_equal(obs, obs2)
+        assert [rew, terminated, truncated] == rest[:3]
+        steps += 1
+    assert (truncated and steps == horizon) or (terminated and steps <= horizon)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"tasks": "multigoal"}, "tasks names two or more tasks joined by \"+\" (got 'multigoal'); a single task is "
+                             "csql/<name>"),
+    ({}, "(got '')"),
+    ({"tasks": "multigoal+point-reach-left"}, "'multigoal' and 'point-reach-left' do not share dynamics"),
+    ({"tasks": "nope+multigoal"}, "unknown task 'nope'"),
+])
+def test_gymnasium_make_of_a_bad_combination_is_a_one_line_csql_error(kwargs, message):
+    with pytest.raises(CsqlError) as err:
+        gym.make(COMBINED_ID, **kwargs).reset()
+    assert message in str(err.value) and len(str(err.value).splitlines()) == 1
 
 
 @pytest.mark.parametrize("name", [COMBINED["point"], COMBINED["maze"]])

@@ -340,3 +340,105 @@ def test_four_trials_save_into_one_registry_at_once(ray_session, tmp_path):
     checks = Registry(registry).verify()
     assert len(checks) == 4 and all(ok for _, ok, _ in checks), checks
     assert not [p for p in registry.iterdir() if p.name.startswith(".tmp-")]
+
+
+# --------------------------------------------------------------------------- fine-tuning sweeps (--init)
+FT_SETS = [s for s in SETS if s != "hidden=32,32"]  # the networks come from the init
+FT_INIT = "multigoal-sql-alpha1-s0@1"  # trained by sweep_a
+
+
+def finetune_args(registry: Path, out: Path, init: str = f"{FT_INIT},scratch", task: str = "multigoal",
+                  extra: tuple[str, ...] = ()) -> list[str]:
+    """2 seeds x (sweep_a's alpha=1 seed-0 entry, scratch) on multigoal, 400 steps, a report every 100."""
+    return ["sweep", "--task", task, "--seeds", "0-1", "--init", init, "--steps", "400", "--registry", str(registry),
+            "--out", str(out), *(f"--set={s}" for s in FT_SETS), *extra]
+
+
+@pytest.fixture(scope="module")
+def finetune_registry(sweep_a, tmp_path_factory):
+    """A copy of sweep_a's registry: the inits of the fine-tuning sweeps, and where their entries go."""
+    reg = tmp_path_factory.mktemp("ftreg") / "registry"
+    shutil.copytree(sweep_a / "registry", reg)
+    return reg
+
+
+@pytest.fixture(scope="module")
+def finetune_sweep(finetune_registry, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ftsweep") / "f"
+    res = runner.invoke(app, finetune_args(finetune_registry, out))
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_finetune_dry_run_names_each_init(finetune_registry, tmp_path):
+    pt = tmp_path / "init.pt"
+    from composable_sql.registry import Registry
+
+    Registry(finetune_registry).export(FT_INIT, pt)
+    res = runner.invoke(app, finetune_args(finetune_registry, tmp_path / "d", f"multigoal-sql-alpha10-s1,{pt},scratch",
+                                           extra=("--dry-run",)))
+    assert res.exit_code == 0, res.output
+    assert "6 trials" in res.output and not (tmp_path / "d").exists()
+    assert "multigoal | sql init=multigoal-sql-alpha10-s1@1 | seed 1" in res.output  # the latest version, resolved
+    assert f"multigoal | sql init={pt} | seed 0" in res.output and "multigoal | sql init=scratch | seed 1" in res.output
+    assert "-> multigoal-sql-initmultigoal-sql-alpha10-s1-1-s1" in res.output
+
+
+@pytest.mark.parametrize("init, task, extra, message", [
+    ("nope", "multigoal", (), "--init nope: no policy folder or .pt file there, and no entry 'nope' in the sweep's"),
+    (f"{FT_INIT[:-2]}@9", "multigoal", (), "has no version 9 in the registry"),
+    ("scratch,scratch", "multigoal", (), "'scratch' is given twice"),
+    (FT_INIT, "multigoal", ("--algo", "ddpg"), "--init fine-tunes with soft Q-learning, as csql finetune does"),
+    (FT_INIT, "multigoal", ("--grid", "init=a,b"), "--grid init: give the inits with --init A,B"),
+    (FT_INIT, "multigoal", ("--set", "hidden=8,8"), "--set hidden: a fine-tuning trial's networks come from its init"),
+    (FT_INIT, "multigoal", ("--grid", "alpha=1,2"), "--grid alpha: a fine-tuning trial's alpha starts at its init's"),
+    (FT_INIT, "reach-right", (), f"cannot fine-tune {FT_INIT} on reach-right"),
+])
+def test_finetune_bad_input_is_one_line_before_any_trial(finetune_registry, tmp_path, init, task, extra, message):
+    out = tmp_path / "bad"
+    res = runner.invoke(app, finetune_args(finetune_registry, out, init, task, extra))
+    assert res.exit_code == 1, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], res.output
+    assert not out.exists()
+
+
+def test_finetune_sweep_trials_equal_plain_finetune_calls(finetune_sweep, finetune_registry):
+    import torch
+
+    from composable_sql.algos import train_on_task
+    from composable_sql.finetune import plan_finetune, run_finetune
+    from composable_sql.registry import Registry
+
+    results = json.loads((finetune_sweep / "results.json").read_text())
+    assert results["complete"] and [r["setting"] for r in results["runs"]] == [
+        f"sql init={FT_INIT}", f"sql init={FT_INIT}", "sql init=scratch", "sql init=scratch"]
+    reg = Registry(finetune_registry)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in the trials (--threads-per-trial 1)
+    try:
+        for run in results["runs"]:
+            if run["grid"]["init"] == "scratch":  # an ordinary csql train run
+                alone = train_on_task("multigoal", "sql", 400, run["seed"], None, FT_SETS)
+            else:  # csql finetune --init FT_INIT --task multigoal --steps 400 --seed S --set ...
+                plan = plan_finetune(FT_INIT, "multigoal", 400, run["seed"], overrides=FT_SETS, registry=reg)
+                alone = run_finetune(plan)
+                card = reg.show(run["entry"])
+                assert card["kind"] == "finetuned" and card["parents"][0]["ref"] == FT_INIT
+                assert card["sweep"]["trial"] == run["key"] and card["finetune"]["alpha"]["final"] == 1e-3
+            saved = _weights(finetune_registry, run["entry"])
+            assert _same_weights(saved, {k: v.cpu() for k, v in alone.policy.state_dict().items()}), run["key"]
+            assert _metrics(run["curve"]) == _metrics(alone.result.curve)
+            assert [c["step"] for c in run["curve"]] == [100, 200, 300, 400]
+    finally:
+        torch.set_num_threads(threads)
+    trial_dirs = sorted((finetune_sweep / "tune").glob("t-*"))
+    assert len(trial_dirs) == 4 and all(len(list(d.glob("checkpoint_*"))) == 1 for d in trial_dirs)  # checkpointed
+    assert sorted(r["entry"] for r in results["runs"]) == [
+        "multigoal-sql-initmultigoal-sql-alpha1-s0-1-s0@1", "multigoal-sql-initmultigoal-sql-alpha1-s0-1-s1@1",
+        "multigoal-sql-initscratch-s0@1", "multigoal-sql-initscratch-s1@1"]
+    res = runner.invoke(app, ["sweep-report", str(finetune_sweep), "--json", "--baseline", "sql init=scratch",
+                              "--resamples", "200"])
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)["tasks"]["multigoal"][f"sql init={FT_INIT}"]
+    assert rep["seeds"] == [0, 1] and rep["final"]["success_vs_baseline"]["n"] == 2
