@@ -31,7 +31,7 @@ from composable_sql.cli.main import app
 from composable_sql.errors import CsqlError
 from composable_sql.policy import EnergyPolicy
 from composable_sql.registry import Registry
-from tests.helpers import TINY_SQL
+from tests.helpers import TINY_SQL, nested_tensors
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -52,22 +52,8 @@ def _csql(args: list[str], kill: tuple[str, int] | None = None) -> subprocess.Co
     return subprocess.run([*cmd, *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
 
 
-def _tensors(obj, prefix: str = "") -> dict[str, torch.Tensor]:
-    """Every tensor of a nested state dict, by dotted key."""
-    if isinstance(obj, torch.Tensor):
-        return {prefix: obj}
-    out: dict[str, torch.Tensor] = {}
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            out.update(_tensors(v, f"{prefix}.{k}" if prefix else str(k)))
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            out.update(_tensors(v, f"{prefix}.{i}"))
-    return out
-
-
 def _assert_same_tensors(a: dict, b: dict) -> None:
-    ta, tb = _tensors(a), _tensors(b)
+    ta, tb = nested_tensors(a), nested_tensors(b)
     assert ta.keys() == tb.keys()
     for k in ta:
         assert torch.equal(ta[k], tb[k]), f"{k} differs"

@@ -30,6 +30,7 @@ from typer.testing import CliRunner
 from composable_sql.algos import train_on_task
 from composable_sql.cli.main import app
 from composable_sql.tasks import make_env
+from tests.helpers import nested_tensors
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["hidden=16,16", "batch_size=16", "kernel_particles=4", "value_particles=4", "target_update_interval=25"]
@@ -37,24 +38,8 @@ TINY = ["hidden=16,16", "batch_size=16", "kernel_particles=4", "value_particles=
 
 
 # --------------------------------------------------------------------------- comparing two runs
-def _tensors(obj, prefix: str = "") -> dict[str, torch.Tensor]:
-    """Every tensor of a nested state dict by dotted key (numbers too, as 0-d tensors: a step count or r_bar)."""
-    if isinstance(obj, torch.Tensor):
-        return {prefix: obj}
-    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
-        return {prefix: torch.tensor(obj, dtype=torch.float64)}
-    out: dict[str, torch.Tensor] = {}
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            out.update(_tensors(v, f"{prefix}.{k}" if prefix else str(k)))
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            out.update(_tensors(v, f"{prefix}.{i}"))
-    return out
-
-
 def _assert_same_tensors(got: dict, want: dict, what: str) -> None:
-    tg, tw = _tensors(got), _tensors(want)
+    tg, tw = nested_tensors(got, numbers=True), nested_tensors(want, numbers=True)
     assert tg.keys() == tw.keys(), f"{what}: other keys"
     differ = [k for k in tw if not (tg[k].shape == tw[k].shape and torch.equal(tg[k], tw[k]))]
     assert not differ, f"{what}: {differ[:5]} differ"
