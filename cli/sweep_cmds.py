@@ -25,7 +25,8 @@ def sweep(
     task: Annotated[str | None, typer.Option(help="Tasks, comma-separated (default: multigoal).")] = None,
     seeds: Annotated[str | None, typer.Option(help="Seeds: 0-9, 0,3,5 or both (default: 0).")] = None,
     algo: Annotated[str | None, typer.Option(
-        help="Learners, comma-separated: sql, ddpg, ... (as `csql train`), sb3-sac (bench extra; default: sql).")]
+        help="Learners, comma-separated: sql, ddpg, ... (as `csql train`), sb3-sac, sb3-ddpg (bench extra; "
+             "default: sql).")]
     = None,
     grid: Annotated[list[str] | None, typer.Option(
         "--grid", help="An axis KEY=V1,V2 (list-valued fields: hidden=64,64;128,128); repeatable.")] = None,

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, fields
 
 from composable_sql.errors import CsqlError
 
-PEER_ALGOS = ("sb3-sac",)
+PEER_ALGOS = ("sb3-sac", "sb3-ddpg")
 """Stable-Baselines3 learners run beside ours (``sweep_peers``); they take no ``--grid`` axes or learner fields."""
 MAX_SWEEP_SEEDS = 10_000
 """The most seeds ``--seeds`` takes (each is a trial per task and setting; a typo like ``0-99999999`` is refused

@@ -1,11 +1,14 @@
-"""Stable-Baselines3 peers in a sweep (``--algo sb3-sac``): SB3 SAC trained and evaluated beside ours.
+"""Stable-Baselines3 peers in a sweep (``--algo sb3-sac``, ``sb3-ddpg``): SB3 SAC or DDPG trained and evaluated
+beside ours.
 
 SB3 SAC runs with its own defaults (``SAC("MlpPolicy", env, seed=seed)``: 2x256, batch 256, automatic entropy,
-learning_starts 100) on the task's env, and is evaluated deterministically (its mean action, as SB3's
-``evaluate_policy`` does) by the same ``composable_sql.evaluation.rollout`` as ours, on the same episode reset
+learning_starts 100); SB3 DDPG with its own defaults (400x300, batch 256, learning_starts 100) plus Gaussian action
+noise of standard deviation 0.1 per action dimension (SB3's DDPG adds no noise unless given some; 0.1 is its
+documented example). Both train on the task's env and are evaluated deterministically (the mean or actor action,
+as SB3's ``evaluate_policy`` does) by the same ``composable_sql.evaluation.rollout`` as ours, on the same episode reset
 seeds as the training loop's evaluation (``seed + 7919``) and at the same steps (``eval_every``, ``eval_episodes``).
 An episode is a success if ``info['success']`` was true at any step, as for ours. It needs
-``pip install 'composable-sql[bench]'`` (Stable-Baselines3). There is no ``sb3-ddpg`` peer. Peer runs are not
+``pip install 'composable-sql[bench]'`` (Stable-Baselines3). Peer runs are not
 checkpointed (a dead peer trial starts again) and leave no registry entry (SB3 models are not policies of this
 format).
 """
@@ -20,6 +23,10 @@ from pathlib import Path
 
 from composable_sql.errors import CsqlError
 
+PEERS = ("sb3-sac", "sb3-ddpg")
+"""The Stable-Baselines3 peers ``--algo`` takes."""
+DDPG_NOISE = 0.1
+"""Standard deviation of sb3-ddpg's Gaussian exploration noise, per action dimension."""
 EVAL_SEED = 7919
 """The training loop's evaluation seed offset (``training.train`` evaluates with ``seed + 7919``)."""
 ROW_FIELDS = ("step", "train_wall_s", "success_rate", "mean_return", "collision_rate", "final_distance")
@@ -44,8 +51,8 @@ def source_module(name: str):
 
 def check_peer(algo: str) -> None:
     """``algo`` can run here (before any trial starts)."""
-    if algo != "sb3-sac":
-        raise CsqlError(f"unknown peer {algo!r}; the Stable-Baselines3 peer is sb3-sac")
+    if algo not in PEERS:
+        raise CsqlError(f"unknown peer {algo!r}; the Stable-Baselines3 peers are {', '.join(PEERS)}")
     if importlib.util.find_spec("stable_baselines3") is None:
         raise CsqlError(f"--algo {algo} needs Stable-Baselines3: pip install 'composable-sql[bench]'")
 
@@ -70,22 +77,40 @@ class SB3Policy:
         return action
 
 
+def _model(algo: str, env, seed: int):
+    """The SB3 model of a peer, at SB3's defaults (sb3-ddpg: with ``DDPG_NOISE``)."""
+    if algo == "sb3-ddpg":
+        import numpy as np
+        from stable_baselines3 import DDPG
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        n = env.action_space.shape[0]
+        noise = NormalActionNoise(np.zeros(n), DDPG_NOISE * np.ones(n))
+        return DDPG("MlpPolicy", env, action_noise=noise, seed=seed, verbose=0, device="cpu")
+    from stable_baselines3 import SAC
+
+    return SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu")
+
+
 def run_sb3_sac(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
-    """Train SB3 SAC (its defaults) on ``task`` up to each of ``points`` in turn and evaluate it deterministically on
-    ``episodes`` episodes after each; returns ``{"curve": [...], "wall_s": ...}``, a row per point (``ROW_FIELDS``;
-    ``train_wall_s``: the time in ``learn``, evaluation excluded)."""
+    """SB3 SAC's run of :func:`run_sb3`."""
+    return run_sb3("sb3-sac", task, seed, points, episodes, threads)
+
+
+def run_sb3(algo: str, task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:
+    """Train the SB3 peer ``algo`` (its defaults) on ``task`` up to each of ``points`` in turn and evaluate it
+    deterministically on ``episodes`` episodes after each; returns ``{"curve": [...], "wall_s": ...}``, a row per
+    point (``ROW_FIELDS``; ``train_wall_s``: the time in ``learn``, evaluation excluded)."""
     import torch
 
     torch.set_num_threads(threads)
-    from stable_baselines3 import SAC
-
     from composable_sql.evaluation import rollout, summarize
     from composable_sql.tasks import get_task, make_env
 
     spec = get_task(task)
     env, eval_env = make_env(task), make_env(task)
     env.reset(seed=seed)
-    model = SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu")
+    model = _model(algo, env, seed)
     curve, t_train, done, t0 = [], 0.0, 0, time.perf_counter()
     for p in points:
         s0 = time.perf_counter()
@@ -102,4 +127,4 @@ def run_peer(trial, tcfg, threads: int) -> dict:
     """Train and evaluate the peer of a sweep trial; returns ``{"curve": [...], "wall_s": ...}`` (rows as ours: step,
     train_wall_s, success_rate, mean_return and the task's extra metrics)."""
     check_peer(trial.algo)
-    return run_sb3_sac(trial.task, trial.seed, eval_points(tcfg), tcfg.eval_episodes, threads)
+    return run_sb3(trial.algo, trial.task, trial.seed, eval_points(tcfg), tcfg.eval_episodes, threads)

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 import bench.manipulation as bm
-from composable_sql.sweep_peers import eval_points, run_sb3_sac
+from composable_sql.sweep_peers import eval_points, run_sb3, run_sb3_sac
 from composable_sql.training import TrainConfig
 
 
@@ -26,6 +26,16 @@ def test_sb3_sac_peer_gives_a_row_per_point_and_repeats_exactly():
     assert 0 < first["curve"][0]["train_wall_s"] < first["curve"][1]["train_wall_s"]
     # SB3 seeds its own RNGs and is evaluated deterministically on fixed episode seeds: the same numbers again
     assert [c["mean_return"] for c in first["curve"]] == [c["mean_return"] for c in again["curve"]]
+
+
+def test_sb3_ddpg_peer_explores_with_noise_and_repeats_exactly():
+    pytest.importorskip("stable_baselines3")
+    first = run_sb3("sb3-ddpg", "multigoal", 0, [150, 300], 2, 1)
+    again = run_sb3("sb3-ddpg", "multigoal", 0, [150, 300], 2, 1)
+    assert [c["step"] for c in first["curve"]] == [150, 300]
+    assert [c["mean_return"] for c in first["curve"]] == [c["mean_return"] for c in again["curve"]]
+    other = run_sb3("sb3-sac", "multigoal", 0, [150, 300], 2, 1)
+    assert [c["mean_return"] for c in first["curve"]] != [c["mean_return"] for c in other["curve"]]
 
 
 def test_the_sweep_is_tasks_x_seeds_x_ours_and_sac_with_the_evaluation_asked_for(monkeypatch, capsys, tmp_path):
