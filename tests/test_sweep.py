@@ -6,6 +6,7 @@ The sweep tests share one 2-CPU Ray session, started by the ``ray_session`` fixt
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -262,7 +263,8 @@ def _tune_state(out: Path) -> dict[str, tuple[str, int]]:
 
 def _kill_when_resumable(proc: subprocess.Popen, out: Path, timeout: float = 400) -> dict[str, tuple[str, int]]:
     """SIGKILL the driver once a trial has ended and Tune's saved state has another one running with a checkpoint
-    part-way; returns that state."""
+    part-way, and with it the workers of the trials still running (as a crash of the machine would: on a shared Ray
+    a worker outlives its driver for a while and could finish its trial); returns that state."""
     t0 = time.time()
     while time.time() - t0 < timeout:
         assert proc.poll() is None, "the sweep ended before it could be killed"
@@ -272,6 +274,11 @@ def _kill_when_resumable(proc: subprocess.Popen, out: Path, timeout: float = 400
                          for key, (status, step) in state.items()):
             proc.send_signal(signal.SIGKILL)
             proc.wait()
+            events = _events(out)
+            done = {e["trial"] for e in events if e["event"] == "end"}
+            for pid in {e["pid"] for e in events if e["event"] == "start" and e["trial"] not in done}:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
             return state
         time.sleep(0.05)
     proc.kill()
@@ -302,8 +309,10 @@ def test_killed_driver_resumes_with_the_same_command(sweep_a, ray_session, tmp_p
         status, step = state.get(key, ("PENDING", 0))
         if status == "RUNNING" and step > 0:  # killed part-way: it goes on from its checkpoint, never from 0
             assert all(s >= step for s in starts), (mine, state)
-    resumed = [e for e in after if e["event"] == "start" and e["step"] > 0]
-    assert resumed, (ev, state)  # the kill left a trial half-way, and it went on from its checkpoint
+    # the kill left a trial half-way: it went on from its checkpoint, or (its worker having saved the entry before it
+    # died) it was found saved; never trained again from step 0 (above)
+    resumed = [e for e in after if (e["event"] == "start" and e["step"] > 0) or e["event"] == "skip"]
+    assert resumed, (ev, state)
     a = {r["key"]: r for r in json.loads((sweep_a / "results.json").read_text())["runs"]}
     b = {r["key"]: r for r in json.loads((out / "results.json").read_text())["runs"]}
     assert a.keys() == b.keys()
