@@ -122,6 +122,11 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def set_key(item: str) -> str:
+    """The field a ``KEY=VALUE`` item names, as config fields are spelled (``-`` as ``_``)."""
+    return item.split("=", 1)[0].strip().replace("-", "_")
+
+
 def _key(item: str, flag: str) -> tuple[str, str]:
     key, sep, values = str(item).partition("=")
     key = key.strip().replace("-", "_")
@@ -188,7 +193,7 @@ def expand(tasks: list[str], algos: list[str], seeds: list[int], axes: list[tupl
     from composable_sql.training import TrainConfig
 
     loop = set(asdict(TrainConfig()))
-    peer_sets = tuple(s for s in sets if s.split("=", 1)[0].strip().replace("-", "_") in loop)
+    peer_sets = tuple(s for s in sets if set_key(s) in loop)
     trials = []
     combos = [tuple(zip([k for k, _ in axes], vals, strict=True)) for vals in itertools.product(*(v for _, v in axes))]
     for task, algo in itertools.product(tasks, algos):

@@ -30,6 +30,7 @@ from composable_sql.sweep_grid import (
     parse_list,
     parse_seeds,
     parse_sets,
+    set_key,
 )
 from composable_sql.sweep_store import is_uri
 
@@ -208,7 +209,7 @@ def _check_places(opts: SweepOptions) -> tuple[str, str]:
         path = Path(opts.out.removeprefix("file://")).expanduser().absolute()
         check_writable(path, "--out", folder=True)
         out = str(path)
-    reg_path = Path(opts.registry).expanduser().absolute() if opts.registry else Path(out) / "registry"
+    reg_path = _registry_path(opts)
     check_registry_root(reg_path, write=True)
     return out, str(reg_path)
 
@@ -306,31 +307,26 @@ def resolve_init(text: str, registry: Path) -> str:
     return f"{name}@{int(folder.name)}"
 
 
-def _item_key(item: str) -> str:
-    return str(item).partition("=")[0].strip().replace("-", "_")
-
-
 def _check_inits(opts: SweepOptions, algos: list[str]) -> list[str]:
-    """The resolved ``--init`` values (empty: a training sweep); ``init`` as a --grid or --set key is refused."""
-    for flag, items in (("--grid", opts.grid), ("--set", opts.set)):
-        for item in items:
-            if _item_key(item) == INIT:
-                raise CsqlError(f"{flag} init: give the inits with --init A,B (its own flag; scratch: from fresh "
-                                "networks)")
-    if opts.init is None:
-        return []
-    if algos != [FINETUNE_ALGO]:
+    """The resolved ``--init`` values (empty: a training sweep); ``init`` as a --grid or --set key is refused, and so
+    are ``hidden`` and ``alpha`` in a fine-tuning sweep."""
+    if opts.init is not None and algos != [FINETUNE_ALGO]:
         raise CsqlError(f"--init fine-tunes with soft Q-learning, as csql finetune does: --algo must be "
                         f"{FINETUNE_ALGO} (got {','.join(algos)})")
     for flag, items in (("--grid", opts.grid), ("--set", opts.set)):
         for item in items:
-            key = _item_key(item)
-            if key == "hidden":
+            key = set_key(str(item))
+            if key == INIT:
+                raise CsqlError(f"{flag} init: give the inits with --init A,B (its own flag; scratch: from fresh "
+                                "networks)")
+            if opts.init is not None and key == "hidden":
                 raise CsqlError(f"{flag} hidden: a fine-tuning trial's networks come from its init and cannot be "
                                 "resized")
-            if key == "alpha":
+            if opts.init is not None and key == "alpha":
                 raise CsqlError(f"{flag} alpha: a fine-tuning trial's alpha starts at its init's and anneals to "
                                 "0.001 over half the run (csql finetune's schedule)")
+    if opts.init is None:
+        return []
     registry = _registry_path(opts)
     inits = [resolve_init(x, registry) for x in parse_list(opts.init, "--init")]
     dup = next((x for i, x in enumerate(inits) if x in inits[:i]), None)
@@ -369,8 +365,7 @@ def build_plan(opts: SweepOptions) -> SweepPlan:
     inits = _check_inits(opts, algos)
     axes = parse_grid(opts.grid, list_fields(algos))
     sets = parse_sets(opts.set, {k for k, _ in axes})
-    _check_fields(algos, [*(("--grid", k) for k, _ in axes), *(("--set", s.split("=", 1)[0].strip().replace(
-        "-", "_")) for s in sets)])
+    _check_fields(algos, [*(("--grid", k) for k, _ in axes), *(("--set", set_key(s)) for s in sets)])
     trials = expand(tasks, algos, seeds, [*([(INIT, inits)] if inits else []), *axes], sets, opts.steps)
     notes = []
     checked: dict[tuple[str, str], object] = {}

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from composable_sql.sweep_grid import PEER_ALGOS, Trial
+from composable_sql.sweep_grid import PEER_ALGOS, Trial, set_key
 
 CHECKPOINT_FILE = "checkpoint.pt"
 ROW_KEYS = ("step", "wall_s", "train_wall_s", "mean_return", "success_rate")
@@ -230,7 +230,7 @@ def _checkpoint_at_evaluations(trial: Trial) -> bool:
     """A checkpoint at every evaluation (each reported row comes with one), unless the sweep sets checkpoint_every."""
     from composable_sql.sweep_plan import learner_overrides
 
-    return "checkpoint_every" not in {s.split("=", 1)[0].strip().replace("-", "_") for s in learner_overrides(trial)}
+    return "checkpoint_every" not in {set_key(s) for s in learner_overrides(trial)}
 
 
 def _finetune(trial: Trial, sweep: dict, plan, log: str | None, t0: float) -> None:
