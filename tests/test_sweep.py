@@ -244,8 +244,12 @@ def test_rerun_with_other_settings_is_refused(sweep_a):
 
 
 def _tune_state(out: Path) -> dict[str, tuple[str, int]]:
-    """trial key -> (status, step of its last report) in the experiment state Tune saved (what a restore reads; every
-    report of an evaluation row carries that step's checkpoint)."""
+    """trial key -> (status, step of its latest registered checkpoint) in the experiment state Tune saved (what a
+    restore reads). A report that carries a checkpoint sets the trial's last result at once, but Tune registers the
+    checkpoint only when the worker's save task returns: a state saved in between shows a last result one
+    evaluation ahead of the checkpoint a restore uses."""
+    from ray.tune.trainable.metadata import _TrainingRunMetadata
+
     from composable_sql.sweep_grid import Trial
 
     files = sorted((out / "tune").glob("experiment_state-*.json"), key=lambda f: f.stat().st_mtime)
@@ -254,9 +258,11 @@ def _tune_state(out: Path) -> dict[str, tuple[str, int]]:
     except (ValueError, OSError):  # being written
         return {}
     seen = {}
-    for data in state["trial_data"]:
-        trial, meta = (json.loads(x) if isinstance(x, str) else x for x in data)
-        step = int((meta.get("last_result") or {}).get("step") or 0)
+    for trial_json, meta_json in state["trial_data"]:
+        trial = json.loads(trial_json) if isinstance(trial_json, str) else trial_json
+        manager = _TrainingRunMetadata.from_json_state(meta_json).checkpoint_manager
+        latest = manager.latest_checkpoint_result if manager is not None else None
+        step = int(latest.metrics.get("step") or 0) if latest is not None else 0
         seen[Trial.from_dict(trial["config"]["trial"]).key] = (trial["status"], step)
     return seen
 
@@ -285,8 +291,6 @@ def _kill_when_resumable(proc: subprocess.Popen, out: Path, timeout: float = 400
     pytest.fail("no moment to kill the sweep came")
 
 
-@pytest.mark.skip(reason="known defect (docs/sweep.md): after a crash of driver and workers, a trial Tune's saved "
-                         "state shows part-way was once restarted from an earlier step than that state's")
 def test_killed_driver_resumes_with_the_same_command(sweep_a, ray_session, tmp_path):
     out = tmp_path / "b"
     cmd = [sys.executable, "-m", "composable_sql.cli.main", *SWEEP, "--out", str(out), "--address", ray_session]
