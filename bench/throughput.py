@@ -107,10 +107,12 @@ def time_sql_updates(learner, cfg, n: int) -> float:
 def sb3_model():
     from stable_baselines3 import SAC
 
-    return SAC(
+    from composable_sql.sweep_peers import without_log_folder
+
+    return without_log_folder(SAC(
         "MlpPolicy", StandIn(), policy_kwargs={"net_arch": [128, 128]}, batch_size=128,
         learning_starts=1000, train_freq=1, gradient_steps=1, buffer_size=100_000, device="cpu", seed=0, verbose=0,
-    )
+    ))
 
 
 def time_sb3_updates(n: int) -> float:

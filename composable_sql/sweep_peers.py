@@ -77,6 +77,15 @@ class SB3Policy:
         return action
 
 
+def without_log_folder(model):
+    """``model`` with a logger that writes nothing: SB3's default one makes an empty ``SB3-<time>`` folder in the
+    temp dir at every ``learn``."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 def _model(algo: str, env, seed: int):
     """The SB3 model of a peer, at SB3's defaults (sb3-ddpg: with ``DDPG_NOISE``)."""
     if algo == "sb3-ddpg":
@@ -86,10 +95,10 @@ def _model(algo: str, env, seed: int):
 
         n = env.action_space.shape[0]
         noise = NormalActionNoise(np.zeros(n), DDPG_NOISE * np.ones(n))
-        return DDPG("MlpPolicy", env, action_noise=noise, seed=seed, verbose=0, device="cpu")
+        return without_log_folder(DDPG("MlpPolicy", env, action_noise=noise, seed=seed, verbose=0, device="cpu"))
     from stable_baselines3 import SAC
 
-    return SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu")
+    return without_log_folder(SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu"))
 
 
 def run_sb3_sac(task: str, seed: int, points: list[int], episodes: int, threads: int) -> dict:

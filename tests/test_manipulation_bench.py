@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import tempfile
 
 import pytest
 
@@ -17,9 +18,11 @@ def test_peer_evaluates_where_the_training_loop_does():
     assert eval_points(TrainConfig(steps=700, eval_every=0)) == [700]
 
 
-def test_sb3_sac_peer_gives_a_row_per_point_and_repeats_exactly():
+def test_sb3_sac_peer_gives_a_row_per_point_and_repeats_exactly(monkeypatch, tmp_path):
     pytest.importorskip("stable_baselines3")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger would make its folder
     first = run_sb3_sac("multigoal", 0, [150, 300], 2, 1)
+    assert not list(tmp_path.glob("SB3-*"))  # no SB3-<time> folder left behind
     again = run_sb3_sac("multigoal", 0, [150, 300], 2, 1)
     assert [c["step"] for c in first["curve"]] == [150, 300]
     assert set(first["curve"][0]) == {"step", "train_wall_s", "success_rate", "mean_return"}
