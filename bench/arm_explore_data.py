@@ -28,9 +28,9 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     from bench.common import command, machine
-    from composable_sql.algos import train_on_task
     from composable_sql.tasks import get_task
     from composable_sql.tasks.exploration_data import ARM_EXPLORE, write_exploration_data
+    from composable_sql.training.algos import train_on_task
 
     steps = get_task("explore").default_steps
     t0 = time.perf_counter()

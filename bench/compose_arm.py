@@ -88,7 +88,7 @@ def run_seed(config: dict) -> None:
 
 def _cards(registry: Path) -> dict:
     """What the defaults did, as the entries' cards say: the pre-fill source, the correction, the acting mode."""
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     reg = Registry(registry)
     cards = {name: reg.show(name) for name in (REACH, AVOID, COMBINED)}

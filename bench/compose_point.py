@@ -18,7 +18,7 @@ Goal: composed final distance within 20% of scratch, with <= 10% of scratch's gr
 
 Tabular part: ``maze-two-routes`` split into its two declared reward terms (step_cost, goal_reward);
 constituent i has reward 2 * term_i, so the mean of the two is the maze's own reward; exact
-Q*_C, Q_Sigma and both bounds from ``composable_sql.bounds.tabular_bounds`` at several alphas.
+Q*_C, Q_Sigma and both bounds from ``composable_sql.maxent.divergence.tabular_bounds`` at several alphas.
 
 Writes ``bench/results/compose_point.json`` and ``bench/results/compose_point.png``.
   python bench/compose_point.py                    # the full run (5 seeds, ~15 min at 1 thread)
@@ -39,13 +39,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import command, machine  # noqa: E402
-from composable_sql.algos import train_on_task  # noqa: E402
-from composable_sql.bounds import tabular_bounds  # noqa: E402
-from composable_sql.bounds_continuous import bound_report  # noqa: E402
-from composable_sql.compose import compose, fit_composed_sampler  # noqa: E402
-from composable_sql.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob  # noqa: E402
+from composable_sql.composition.bounds import bound_report  # noqa: E402
+from composable_sql.composition.qsum import compose, fit_composed_sampler  # noqa: E402
+from composable_sql.maxent.divergence import tabular_bounds  # noqa: E402
+from composable_sql.maxent.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob  # noqa: E402
 from composable_sql.tasks import make_env  # noqa: E402
 from composable_sql.tasks.point import DISC_CENTER, DISC_RADIUS, TARGET_X, TARGET_Y  # noqa: E402
+from composable_sql.training.algos import train_on_task  # noqa: E402
 
 LEFT, UP, AVOID = "point-reach-left", "point-reach-up", "point-avoid-disc"
 PAIRS = {"L+U": (LEFT, UP), "L+U+A": (LEFT, UP, AVOID)}

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS  # noqa: E402
 from bench.sweep_bench import add_sweep_args, run_bench_sweep, write_bench  # noqa: E402
-from composable_sql.sweep_plan import SweepOptions  # noqa: E402
+from composable_sql.sweep.plan import SweepOptions  # noqa: E402
 
 TASKS = {"robosuite": "explore", "metaworld": "mw-explore"}
 EPISODES = 20
@@ -58,7 +58,7 @@ def policy_label(run: dict) -> str:
 def analyse_run(run: dict, registry: str) -> dict:
     """Roll the run's trained entry out ``EPISODES`` times: its eef paths, R, distance and return."""
     from composable_sql.evaluation import rollout
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
     from composable_sql.tasks import make_env
 
     policy, _ = Registry(registry).load(run["entry"])
@@ -75,7 +75,7 @@ def analyse_run(run: dict, registry: str) -> dict:
 def summarize(rows: list[dict]) -> dict:
     """Per policy label, over seeds: ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval) of R, the mean
     final distance and the mean return, and the per-seed values."""
-    from composable_sql.sweep_stats import describe
+    from composable_sql.sweep.stats import describe
 
     out = {}
     for label in dict.fromkeys(r["label"] for r in rows):

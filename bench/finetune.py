@@ -12,7 +12,7 @@ A sweep definition plus a report (``bench/sweep_bench.py``). Per family (robosui
      scratch), and per seed, from the runs' evaluation curves (every ``--eval-every`` env steps, ``--eval-episodes``
      episodes, sampled actions): env steps to 80% success (a run that never gets there counts as the full budget,
      a lower bound), final success, area under the success curve (mean success over the evaluation points), each
-     summarized over seeds with ``composable_sql.sweep_stats.describe``.
+     summarized over seeds with ``composable_sql.sweep.stats.describe``.
 Goal: the MaxEnt init reaches 80% success in at most half the env steps of scratch on every task.
 Family ``compose``: composition as initialization: reach-left and avoid-obstacle trained with their defaults
 (pretraining sweep), composed by the library (``composition_entry.compose_entry``: mean weights, sampler fitted 500
@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS, command  # noqa: E402
 from bench.sweep_bench import add_sweep_args, run_bench_sweep, work_dir, write_bench  # noqa: E402
-from composable_sql.sweep_plan import SCRATCH, SweepOptions  # noqa: E402
+from composable_sql.sweep.plan import SCRATCH, SweepOptions  # noqa: E402
 
 FAMILIES = {
     "robosuite": {"pretrain": ("explore",), "tasks": ("reach-right", "reach-forward"),
@@ -131,8 +131,8 @@ def pretrain(family: str, args: argparse.Namespace, registry: str) -> tuple[dict
 def compose(registry: str, parents: list[str]) -> str:
     """Compose the parents as ``csql compose --no-correct --no-bounds`` does (mean weights, sampler fitted 500
     steps); the entry is made once (a rerun finds it: the same parents give the same ref)."""
-    from composable_sql.composition_entry import compose_entry, load_parent
-    from composable_sql.registry import Registry
+    from composable_sql.composition.entry import compose_entry, load_parent
+    from composable_sql.storage.registry import Registry
 
     reg, name = Registry(registry), "reach-left+avoid-obstacle-composed"
     for version in reversed(reg.versions(name)):
@@ -157,7 +157,7 @@ def precheck(family: str, args: argparse.Namespace, registry: str) -> None:
     """The fine-tuning sweep's options checked before any pretraining (its inits do not exist yet: with scratch
     only, so a bad ``--set`` or task is one line now, not after hours of pretraining)."""
     from composable_sql.errors import CsqlError
-    from composable_sql.sweep_plan import build_plan
+    from composable_sql.sweep.plan import build_plan
 
     opts = finetune_options(family, args, registry, {})
     opts.out = work_dir(args, part_name("finetune", family, opts))
@@ -185,7 +185,7 @@ def curve_stats(curve: list[dict]) -> dict:
 def measures(runs: list[dict], names: dict[str, str], resamples: int) -> dict:
     """Per task and init: the per-seed measures and their mean, IQM and 95% bootstrap CI over seeds
     (``sweep_stats.describe``); whether the MaxEnt (or composed) init met the goal against scratch."""
-    from composable_sql.sweep_stats import describe
+    from composable_sql.sweep.stats import describe
 
     out: dict = {}
     for task in dict.fromkeys(r["task"] for r in runs):
@@ -283,8 +283,8 @@ def main() -> None:
              "threshold": THRESHOLD, "inits": names, "pretrained": pretrained,
              "measures": table}
     path = write_bench(args.name, finetuned if len(finetuned) > 1 else finetuned[0], extra, BASELINE)
-    from composable_sql.sweep_plot import plot_report
-    from composable_sql.sweep_report import build_report
+    from composable_sql.sweep.plot import plot_report
+    from composable_sql.sweep.report import build_report
 
     figure = RESULTS / f"{args.name}.png"
     plot_report(build_report({"runs": runs}, BASELINE, RESAMPLES), figure)

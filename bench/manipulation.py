@@ -2,7 +2,7 @@
 
 A sweep definition plus a report. The sweep (``csql sweep`` on Ray Tune, through ``bench/sweep_bench.py``) is
 tasks x seeds x {ours at its defaults (``sql``), SB3 SAC at its own defaults (``sb3-sac``,
-``composable_sql.sweep_peers``)}, each trial at the task's default steps (``--steps`` to cut them). Both are evaluated
+``composable_sql.sweep.peers``)}, each trial at the task's default steps (``--steps`` to cut them). Both are evaluated
 on ``--eval-episodes`` episodes with the same reset seeds every ``eval_every`` env steps (the task's own interval,
 ``csql config --task T``, unless ``--eval-every``) and at the end: ours with its stochastic policy, as the training
 loop evaluates it, SAC deterministically, as SB3's ``evaluate_policy`` does. An episode is a success if
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS  # noqa: E402
 from bench.sweep_bench import add_sweep_args, run_bench_sweep, write_bench  # noqa: E402
-from composable_sql.sweep_plan import SweepOptions  # noqa: E402
+from composable_sql.sweep.plan import SweepOptions  # noqa: E402
 
 DEFAULT_TASKS = ("reach-left", "avoid-obstacle", "reach-left+avoid-obstacle", "mw/reach-v3")
 ALGOS = ("sql", "sb3-sac")
@@ -48,8 +48,8 @@ def sweep_options(args: argparse.Namespace) -> SweepOptions:
 def wall_times(results: dict, baseline: str = BASELINE) -> dict:
     """Per task and setting, at each budget every seed has: the training wall time over seeds (``describe``) and its
     mean over the mean of the baseline's on the seeds both have (``ratio_to_baseline``)."""
-    from composable_sql.sweep_report import budgets, grouped
-    from composable_sql.sweep_stats import describe
+    from composable_sql.sweep.report import budgets, grouped
+    from composable_sql.sweep.stats import describe
 
     def at(run: dict, step: int) -> float | None:
         row = next((c for c in run["curve"] if c["step"] == step), None)
@@ -84,10 +84,10 @@ def greedy_final(results: dict, n: int, baseline: str = BASELINE) -> dict:
     import torch
 
     from composable_sql.evaluation import rollout, summarize
-    from composable_sql.registry import Registry
-    from composable_sql.sweep_peers import EVAL_SEED
-    from composable_sql.sweep_report import grouped
-    from composable_sql.sweep_stats import describe, paired_difference
+    from composable_sql.storage.registry import Registry
+    from composable_sql.sweep.peers import EVAL_SEED
+    from composable_sql.sweep.report import grouped
+    from composable_sql.sweep.stats import describe, paired_difference
     from composable_sql.tasks import get_task, make_env
 
     torch.set_num_threads(int(results["sweep"]["threads_per_trial"]))  # the trials' arithmetic (their thread count)
@@ -141,7 +141,7 @@ def main() -> None:
         extra["greedy_final"] = greedy_final(results, args.greedy)
     figure = RESULTS / f"{args.name}.png"
     path = write_bench(args.name, results, extra, BASELINE, figure)
-    from composable_sql.sweep_report import grouped
+    from composable_sql.sweep.report import grouped
 
     for task, settings in grouped(results["runs"]).items():
         for setting, by_seed in settings.items():

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS  # noqa: E402
 from bench.sweep_bench import add_sweep_args, run_bench_sweep, write_bench  # noqa: E402
-from composable_sql.sweep_plan import SweepOptions  # noqa: E402
+from composable_sql.sweep.plan import SweepOptions  # noqa: E402
 
 TASK = "multigoal"
 ALGOS = ("sql", "ddpg")
@@ -48,7 +48,7 @@ def summarize(rows: list[dict]) -> dict:
     """Per algo, over seeds: ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval) of the final goals
     reached and success rate, and of the first step with all four goals over the seeds that reached them (``n``
     says how many; None if none did); the per-seed values (None: never)."""
-    from composable_sql.sweep_stats import describe
+    from composable_sql.sweep.stats import describe
 
     out = {}
     for algo in dict.fromkeys(r["algo"] for r in rows):
@@ -101,8 +101,8 @@ def plot(runs: list[dict], path: Path) -> None:
 
 def paper_figures(results: dict, name: str) -> list[Path]:
     """The paper-style figure (``plotting.plot_multigoal``) of each algo's first seed, from its registry entry."""
-    from composable_sql.plotting import plot_multigoal
-    from composable_sql.registry import Registry
+    from composable_sql.figures.multigoal import plot_multigoal
+    from composable_sql.storage.registry import Registry
     from composable_sql.tasks import make_env
 
     reg = Registry(results["sweep"]["registry"])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from bench.common import command, write_json
 from composable_sql.errors import CsqlError
-from composable_sql.sweep_plan import SweepOptions, build_plan
+from composable_sql.sweep.plan import SweepOptions, build_plan
 
 
 def add_sweep_args(ap: argparse.ArgumentParser, name: str, cpus: int | None = None) -> None:
@@ -39,7 +39,7 @@ def run_bench_sweep(opts: SweepOptions, args: argparse.Namespace, part: str | No
     """Run (or resume) the benchmark's sweep; its ``results.json`` as a dict (None with ``--dry-run``).
 
     ``opts.out`` defaults to :func:`work_dir`; ``--cpus`` and ``--address`` come from ``args``."""
-    from composable_sql.sweep_runner import run_sweep
+    from composable_sql.sweep.runner import run_sweep
 
     opts.out = opts.out or work_dir(args, part)
     opts.cpus = opts.cpus if opts.cpus is not None else args.cpus
@@ -68,7 +68,7 @@ def run_bench_sweep(opts: SweepOptions, args: argparse.Namespace, part: str | No
 
 def report(results: dict, baseline: str | None = None) -> dict:
     """``csql sweep-report``'s numbers for these results."""
-    from composable_sql.sweep_report import build_report, resolve_baseline
+    from composable_sql.sweep.report import build_report, resolve_baseline
 
     return build_report(results, resolve_baseline(baseline, results["runs"]))
 
@@ -84,7 +84,7 @@ def write_bench(name: str, results: dict | list[dict], extra: dict | None = None
                "runs": [run for r in parts for run in r["runs"]],
                "report": reports[0] if len(reports) == 1 else reports, **(extra or {})}
     if figure is not None:
-        from composable_sql.sweep_plot import plot_report
+        from composable_sql.sweep.plot import plot_report
 
         plot_report(reports[0], figure)
     return write_json(name, payload)

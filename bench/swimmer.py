@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS  # noqa: E402
 from bench.sweep_bench import add_sweep_args, run_bench_sweep, write_bench  # noqa: E402
-from composable_sql.sweep_plan import SweepOptions  # noqa: E402
+from composable_sql.sweep.plan import SweepOptions  # noqa: E402
 
 TASK = "swimmer-finish"
 ALGOS = ("sql", "ddpg")
@@ -57,7 +57,7 @@ def first_crossed_eval_step(curve: list[dict]) -> int | None:
 def analyse_run(run: dict, registry: str, finish_x: float) -> dict:
     """Roll the run's trained entry out ``FINAL_EPISODES`` times; its direction, crossing and x over time."""
     from composable_sql.evaluation import rollout
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
     from composable_sql.tasks import make_env
 
     policy, _ = Registry(registry).load(run["entry"])
@@ -81,7 +81,7 @@ def analyse_run(run: dict, registry: str, finish_x: float) -> dict:
 def summarize(rows: list[dict]) -> dict:
     """Per algo, over seeds (one value per run): forward, crossing, both (0/1) and the mean final displacement,
     each as ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval over seeds)."""
-    from composable_sql.sweep_stats import describe
+    from composable_sql.sweep.stats import describe
 
     out = {}
     for algo in dict.fromkeys(r["algo"] for r in rows):

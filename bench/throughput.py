@@ -65,8 +65,8 @@ def naive_pair_forward(self, state, other):
 
 def sql_learner(variant: str = "default"):
     """variant: default | naive (per-particle concatenation) | unfused (for-loop Adam) | compiled."""
-    from composable_sql.networks import PairMLP
-    from composable_sql.sql import SoftQLearner, SQLConfig
+    from composable_sql.learners.sql import SoftQLearner, SQLConfig
+    from composable_sql.models.networks import PairMLP
 
     cfg = SQLConfig(alpha=0.1, hidden=(128, 128), batch_size=128, kernel_particles=16, value_particles=16)
     learner = SoftQLearner(OBS, ACT, cfg, "cpu", 0)
@@ -84,7 +84,7 @@ def sql_learner(variant: str = "default"):
 
 
 def filled_replay(n: int = 5000):
-    from composable_sql.replay import ReplayBuffer
+    from composable_sql.learners.replay import ReplayBuffer
 
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(OBS, ACT, 100_000)
@@ -107,7 +107,7 @@ def time_sql_updates(learner, cfg, n: int) -> float:
 def sb3_model():
     from stable_baselines3 import SAC
 
-    from composable_sql.sweep_peers import without_log_folder
+    from composable_sql.sweep.peers import without_log_folder
 
     return without_log_folder(SAC(
         "MlpPolicy", StandIn(), policy_kwargs={"net_arch": [128, 128]}, batch_size=128,
@@ -127,7 +127,7 @@ def time_sb3_updates(n: int) -> float:
 
 
 def time_sql_loop(n: int) -> float:
-    from composable_sql.training import TrainConfig, train
+    from composable_sql.training.loop import TrainConfig, train
 
     learner, cfg = sql_learner()
     tcfg = TrainConfig(steps=1000 + n, warmup_steps=1000, learning_starts=1000, eval_every=0, eval_episodes=1)

@@ -36,7 +36,7 @@ def check_threads(n: int) -> None:
 def check_registry_root(registry: Path | None, write: bool = False):
     """The Registry of ``--registry`` (else $CSQL_REGISTRY, else the default store), refused now if it
     is a file, or (``write``) if a new entry could not be written there."""
-    from composable_sql.registry import ENV_VAR, Registry
+    from composable_sql.storage.registry import ENV_VAR, Registry
 
     reg = Registry(registry)
     flag = "--registry" if registry is not None else (f"${ENV_VAR}" if os.environ.get(ENV_VAR) else "registry root")
@@ -66,7 +66,7 @@ def check_writable(path: Path, flag: str, folder: bool = False) -> None:
     ``folder``: ``path`` itself is a folder to create or fill (a registry root, a policy folder).
     """
     path = Path(path)  # as the writers will open it (they do not expand ~)
-    from composable_sql.policy_io import check_not_inside_stored
+    from composable_sql.storage.policy_folder import check_not_inside_stored
 
     check_not_inside_stored(path, flag)
     if folder and path.exists() and not path.is_dir():

@@ -1,6 +1,6 @@
 """``csql compose A B [C ...]``: compose registry entries by Q-addition into a new ``composed`` entry.
 
-Thin: parse, call ``composable_sql.composition_entry.compose_entry``, save, print.
+Thin: parse, call ``composable_sql.composition.entry.compose_entry``, save, print.
 """
 
 from __future__ import annotations
@@ -45,12 +45,12 @@ def compose(
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
 ):
     """Compose entries by adding their soft Q-functions; store a `composed` entry with a bound report."""
-    from composable_sql.algos import resolve_device
     from composable_sql.cli.checks import check_registry_root, check_seed
     from composable_sql.cli.main import _threads
-    from composable_sql.compose import parse_weights
-    from composable_sql.composition_entry import compose_entry, load_parent
-    from composable_sql.registry import entry_name_for_task
+    from composable_sql.composition.entry import compose_entry, load_parent
+    from composable_sql.composition.qsum import parse_weights
+    from composable_sql.storage.registry import entry_name_for_task
+    from composable_sql.training.algos import resolve_device
 
     _threads(threads)
     check_seed(seed)

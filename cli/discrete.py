@@ -45,8 +45,8 @@ def solve(
 ):
     """Exact soft value iteration on a maze: print (or save) the soft-optimal policy."""
     from composable_sql.cli.main import _task_name
-    from composable_sql.maze_plot import arrow_grid, plot_maze_values
-    from composable_sql.soft_vi import soft_value_iteration
+    from composable_sql.figures.maze import arrow_grid, plot_maze_values
+    from composable_sql.maxent.soft_vi import soft_value_iteration
 
     task = _task_name(task, maze, default="maze-two-routes")
     spec, env = _maze_env(task)
@@ -58,7 +58,7 @@ def solve(
     if output is not None and output.suffix.lower() not in (".json", ".png", ""):
         raise CsqlError(f"-o must name a .json file, a .png file or a policy folder (got {output})")
     if output is not None and output.suffix == "":
-        from composable_sql.policy_io import check_policy_out
+        from composable_sql.storage.policy_folder import check_policy_out
 
         check_policy_out(output, overwrite, "-o")
     if output is not None:
@@ -103,9 +103,9 @@ def _move_names(base) -> tuple[str, ...]:
 
 def _save_solution(path: Path, spec, env, sol, alpha: float, gamma: float, tol: float, overwrite: bool) -> None:
     """The exact solution as a policy folder (kind 'solved'), loadable like a trained one."""
-    from composable_sql.discrete_policy import TabularPolicy
-    from composable_sql.policy_io import save_policy
-    from composable_sql.spaces import space_to_json
+    from composable_sql.models.discrete_policies import TabularPolicy
+    from composable_sql.storage.policy_folder import save_policy
+    from composable_sql.storage.spaces import space_to_json
 
     policy = TabularPolicy(sol.q.shape[0], sol.q.shape[1], alpha, gamma, sol.q)
     card = {

@@ -1,6 +1,6 @@
 """``csql finetune --init REF --task T``: fine-tune a pretrained policy on a new task into a ``finetuned`` entry.
 
-Thin: parse, call ``composable_sql.finetune`` (plan, run, card), save, print.
+Thin: parse, call ``composable_sql.training.finetune`` (plan, run, card), save, print.
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def finetune(
     """Fine-tune a pretrained policy (soft, DDPG or composed) on a task, annealing alpha; save a `finetuned` entry."""
     from composable_sql.cli.checks import check_registry_root, check_seed
     from composable_sql.cli.main import _check_checkpoint, _print_metrics, _recorder, _threads
-    from composable_sql.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
-    from composable_sql.progress import training_progress
-    from composable_sql.registry import validate_name
+    from composable_sql.storage.registry import validate_name
+    from composable_sql.training.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
+    from composable_sql.training.progress import training_progress
 
     _threads(threads)
     for name, val, low in (("eval-every", eval_every, 0), ("eval-episodes", eval_episodes, 1),
@@ -72,7 +72,7 @@ def finetune(
         if val is not None and val < low:
             raise CsqlError(f"--{name} must be >= {low} (got {val})")
     if resume is not None:
-        from composable_sql.training import check_checkpoint_file
+        from composable_sql.training.loop import check_checkpoint_file
 
         check_checkpoint_file(resume)  # garbage is one line now, before any warning or note
     _check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)

@@ -87,8 +87,8 @@ def _card_task(card: dict, path) -> str:
 
 def _load(path: Path, device: str = "cpu", registry: Path | None = None):
     """A policy folder, a .pt export, or a registry ref (name or name@v, in ``registry`` or the default one)."""
-    from composable_sql.algos import resolve_device
-    from composable_sql.registry import load_any
+    from composable_sql.storage.registry import load_any
+    from composable_sql.training.algos import resolve_device
 
     if registry is not None and not registry.is_dir():
         raise CsqlError(f"--registry {registry} is not a folder")
@@ -137,12 +137,12 @@ def train(
         "--no-prefill", help="Start with an empty replay (no packaged pre-fill on the arm family tasks).")] = False,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
-    from composable_sql.algos import prepare, train_on_task
-    from composable_sql.cards import trained_card
     from composable_sql.cli.checks import check_registry_root, check_seed, check_writable
-    from composable_sql.policy_io import save_policy
-    from composable_sql.progress import training_progress
+    from composable_sql.storage.cards import trained_card
+    from composable_sql.storage.policy_folder import save_policy
     from composable_sql.tasks import get_task, make_env
+    from composable_sql.training.algos import prepare, train_on_task
+    from composable_sql.training.progress import training_progress
 
     task = _task_name(task, maze)
     _threads(threads)
@@ -168,19 +168,19 @@ def train(
         if val is not None and val < 0:
             raise CsqlError(f"--{name.replace('_', '-')} must be >= 0 (got {val})")
     if resume is not None:
-        from composable_sql.training import check_checkpoint_file
+        from composable_sql.training.loop import check_checkpoint_file
 
         check_checkpoint_file(resume)  # garbage is one line now, before any warning or note
     _check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
     if out is not None:
-        from composable_sql.policy_io import check_policy_out
+        from composable_sql.storage.policy_folder import check_policy_out
 
         check_policy_out(out, overwrite)
     if entry_name is not None and not entry_name.strip():
         raise CsqlError("--name must not be empty")
     reg = None
     if out is None:
-        from composable_sql.registry import entry_name_for_task, validate_name
+        from composable_sql.storage.registry import entry_name_for_task, validate_name
 
         reg = check_registry_root(registry, write=True)
         entry_name = validate_name(entry_name) if entry_name else entry_name_for_task(task)
@@ -197,7 +197,7 @@ def train(
     if prefill is not None and no_prefill:
         raise CsqlError("give --prefill REF or --no-prefill, not both")
     if prefill is not None:
-        from composable_sql.prefill import check_prefill_run, load_prefill
+        from composable_sql.training.prefill import check_prefill_run, load_prefill
 
         check_prefill_run(algo_obj.action, algo, resume)  # before the source is read
         rows, record = load_prefill(prefill, reg if reg is not None else check_registry_root(None), spec, env,
@@ -206,7 +206,7 @@ def train(
                           f"(task {record['task']}), relabelled with {task}'s reward", markup=False,
                           highlight=False, soft_wrap=True)
     elif not no_prefill and algo_obj.action == "continuous" and spec.default_prefill:
-        from composable_sql.prefill import packaged_prefill
+        from composable_sql.training.prefill import packaged_prefill
 
         rows, record = packaged_prefill(spec, env, cfg.replay_size)
         if resume is not None:  # the checkpoint's replay holds them; its metadata must name the same source
@@ -283,7 +283,7 @@ def _recorder(every: int, task: str, spec, name: str, tcfg):
         raise CsqlError(f"--record-every records continuous tasks; {task!r} has {spec.action} actions")
     import tempfile
 
-    from composable_sql.recording import PeriodicRecorder
+    from composable_sql.recording.recorder import PeriodicRecorder
     from composable_sql.tasks import make_env
 
     folder = Path("recordings")
@@ -350,7 +350,7 @@ def acting_greedy(greedy: int | None, card: dict, deterministic: bool = False, q
 
 def _check_greedy(policy, greedy: int) -> None:
     """--greedy N needs a continuous energy policy (one with a Q over actions and a sampler)."""
-    from composable_sql.policy import EnergyPolicy
+    from composable_sql.models.energy_policy import EnergyPolicy
 
     if greedy and not isinstance(policy, EnergyPolicy):
         raise CsqlError(f"--greedy is for continuous policies; this is a {type(policy).__name__} "
@@ -376,7 +376,7 @@ def eval_cmd(
     """Roll a saved policy out and print its metrics (a table, or JSON)."""
     from composable_sql.cli.checks import check_seed
     from composable_sql.evaluation import rollout, summarize
-    from composable_sql.spaces import check_spaces
+    from composable_sql.storage.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
     task = _task_name(task, maze, default=None)
@@ -396,7 +396,7 @@ def eval_cmd(
     metrics = summarize(rollout(policy, env, episodes, seed, deterministic, greedy=greedy), spec.metrics)
     metrics = {"task": task, "policy": str(path), "greedy": greedy, **metrics}
     if as_json:
-        from composable_sql.policy_io import strict_json
+        from composable_sql.storage.policy_folder import strict_json
 
         typer.echo(strict_json(metrics))
     else:
@@ -422,7 +422,7 @@ def plot(
 ):
     """Draw a policy: multigoal trajectories + Q landscapes; maze V and pi; arm paths and the training curve."""
     from composable_sql.cli.checks import check_new_file, check_seed
-    from composable_sql.spaces import check_spaces
+    from composable_sql.storage.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
     task = _task_name(task, maze, default=None)
@@ -446,15 +446,15 @@ def plot(
     env = make_env(task)
     check_spaces(card, env)
     if task == "multigoal":
-        from composable_sql.plotting import plot_multigoal
+        from composable_sql.figures.multigoal import plot_multigoal
 
         plot_multigoal(policy, env, output, episodes=episodes or 100, seed=seed)
     elif spec.action == "discrete":
-        from composable_sql.maze_plot import plot_discrete
+        from composable_sql.figures.maze import plot_discrete
 
         plot_discrete(policy, env, output, episodes=episodes or 100, seed=seed)
     else:
-        from composable_sql.continuous_plot import plot_continuous
+        from composable_sql.figures.continuous import plot_continuous
 
         _check_greedy(policy, greedy)
         plot_continuous(policy, env, output, episodes=episodes or 10, seed=seed, greedy=greedy,
@@ -492,10 +492,10 @@ def config(
     """Show every learner and loop setting with its default and meaning (for --set)."""
     from dataclasses import asdict
 
-    from composable_sql.algos import build_configs, check_algo_fits, get_algo
-    from composable_sql.config_docs import field_docs
+    from composable_sql.config_fields import field_docs
     from composable_sql.tasks import get_task
-    from composable_sql.training import TrainConfig
+    from composable_sql.training.algos import build_configs, check_algo_fits, get_algo
+    from composable_sql.training.loop import TrainConfig
 
     algo_obj = get_algo(algo)
     cfg, tcfg = algo_obj.config_cls(), TrainConfig()

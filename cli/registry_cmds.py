@@ -1,7 +1,7 @@
 """``csql registry ...``: list, show, verify, remove, export and import registry entries.
 
 Every command takes ``--registry DIR`` (default: ``$CSQL_REGISTRY``, else the default
-store, see ``composable_sql.registry.default_root``). Entries are ``name`` (latest) or
+store, see ``composable_sql.storage.registry.default_root``). Entries are ``name`` (latest) or
 ``name@VERSION``.
 """
 
@@ -64,7 +64,7 @@ def list_cmd(
     reg = _registry(registry)
     rows = reg.list()
     if as_json:
-        from composable_sql.policy_io import strict_json
+        from composable_sql.storage.policy_folder import strict_json
         typer.echo(strict_json(rows))
         return
     if not rows:
@@ -94,7 +94,7 @@ def show_cmd(
     card = reg.show(ref)
     path = reg.resolve(ref)
     if as_json:
-        from composable_sql.policy_io import strict_json
+        from composable_sql.storage.policy_folder import strict_json
         typer.echo(strict_json({**card, "path": str(path)}))
         return
     table = Table("field", "value", title=escape(f"{card['name']}@{card['version']}"),

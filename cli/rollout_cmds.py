@@ -1,6 +1,6 @@
 """``csql rollout NAME --task T``: roll a policy out and write a Rerun recording (``.rrd``).
 
-Thin: parse, check, call ``composable_sql.recording.record_rollouts``, print. Nothing is spawned:
+Thin: parse, check, call ``composable_sql.recording.recorder.record_rollouts``, print. Nothing is spawned:
 the file is written and its path printed with the commands that open it (native and web viewer).
 """
 
@@ -54,8 +54,8 @@ def rollout(
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
     from composable_sql.cli.checks import check_seed, check_writable
     from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads, acting_greedy
-    from composable_sql.recording import check_recordable, default_recording_path, record_rollouts
-    from composable_sql.spaces import check_spaces
+    from composable_sql.recording.recorder import check_recordable, default_recording_path, record_rollouts
+    from composable_sql.storage.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
     if video:  # before anything imports mujoco, which picks its GL backend on import

@@ -1,6 +1,6 @@
 """``csql sweep`` (seeds x tasks x settings x inits on Ray Tune) and ``csql sweep-report`` (tables, a figure).
 
-Thin: parse, call ``composable_sql.sweep_plan`` / ``sweep_runner`` / ``sweep_report``, print.
+Thin: parse, call ``composable_sql.sweep.plan`` / ``sweep_runner`` / ``sweep_report``, print.
 """
 
 from __future__ import annotations
@@ -58,8 +58,8 @@ def sweep(
 ):
     """Train (or, with --init, fine-tune) every task x seed x algo x --grid setting as a Ray Tune trial (local Ray,
     or a cluster)."""
-    from composable_sql.sweep_grid import PEER_ALGOS
-    from composable_sql.sweep_plan import build_plan, merge_options, options_from_toml
+    from composable_sql.sweep.grid import PEER_ALGOS
+    from composable_sql.sweep.plan import build_plan, merge_options, options_from_toml
 
     flags = {"task": task, "seeds": seeds, "algo": algo, "grid": grid or [], "set": set_ or [], "steps": steps,
              "out": out, "registry": registry, "cpus": cpus, "threads_per_trial": threads_per_trial,
@@ -75,7 +75,7 @@ def sweep(
         out_console.print(f"{len(plan.trials)} trials; results in {plan.out}, entries in {plan.registry}",
                           markup=False, highlight=False, soft_wrap=True)
         return
-    from composable_sql.sweep_runner import import_ray, run_sweep
+    from composable_sql.sweep.runner import import_ray, run_sweep
 
     import_ray()  # a missing extra is one line, before anything is written
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -171,7 +171,7 @@ def sweep_report(
     resamples: Annotated[int, typer.Option(help="Bootstrap resamples.")] = 10_000,
 ):
     """Per task: each setting's final and per-budget success and return over seeds (mean, IQM, 95% CI)."""
-    from composable_sql.sweep_report import build_report, load_results
+    from composable_sql.sweep.report import build_report, load_results
 
     if resamples < 100:
         raise CsqlError(f"--resamples must be >= 100 (got {resamples})")
@@ -183,11 +183,11 @@ def sweep_report(
         check_new_file(output, "-o", overwrite)
     report = build_report(load_results(folder), baseline, resamples)
     if output is not None:
-        from composable_sql.sweep_plot import plot_report
+        from composable_sql.sweep.plot import plot_report
 
         plot_report(report, output)
     if as_json:
-        from composable_sql.policy_io import strict_json
+        from composable_sql.storage.policy_folder import strict_json
 
         typer.echo(strict_json(report))
         return

@@ -1,7 +1,7 @@
 """Every task of the project, made by name; importing this registers ``csql/<name>``."""
 
+from composable_sql.tasks.catalog import TaskSpec, get_task, make_env, register_task, task_names
 from composable_sql.tasks.multigoal import MultiGoalEnv, multigoal_metrics
-from composable_sql.tasks.registry import TaskSpec, get_task, make_env, register_task, task_names
 
 register_task(
     TaskSpec(
@@ -20,8 +20,8 @@ register_task(
 __all__ = ["TaskSpec", "get_task", "make_env", "register_task", "task_names", "MultiGoalEnv"]
 from composable_sql.tasks import locomotion as _locomotion  # noqa: F401,E402  (swimmer-finish, ant-* tasks)
 from composable_sql.tasks import maze as _maze  # noqa: F401,E402  (registers the maze-* tasks)
-from composable_sql.tasks import metaworld_tasks as _mw  # noqa: F401,E402  (resolves mw/<task>)
-from composable_sql.tasks import metaworld_variants as _mw_variants  # noqa: F401,E402  (mw-explore, mw-reach-left)
 from composable_sql.tasks import point as _point  # noqa: F401,E402  (registers the point-* tasks)
-from composable_sql.tasks import robosuite_standard as _rs_std  # noqa: F401,E402  (resolves rs/<Env>)
-from composable_sql.tasks import robosuite_tasks as _rs  # noqa: F401,E402  (registers reach-left, avoid-obstacle ...)
+from composable_sql.tasks.metaworld import suite as _mw  # noqa: F401,E402  (resolves mw/<task>)
+from composable_sql.tasks.metaworld import variants as _mw_variants  # noqa: F401,E402  (mw-explore, mw-reach-left)
+from composable_sql.tasks.robosuite import arm_family as _rs  # noqa: F401,E402  (registers reach-left, avoid-obstacle ...)
+from composable_sql.tasks.robosuite import standard as _rs_std  # noqa: F401,E402  (resolves rs/<Env>)

@@ -26,8 +26,8 @@ import gymnasium as gym
 import numpy as np
 
 from composable_sql.errors import CsqlError
-from composable_sql.spaces import space_to_json
-from composable_sql.tasks.registry import TaskSpec
+from composable_sql.storage.spaces import space_to_json
+from composable_sql.tasks.catalog import TaskSpec
 
 SEPARATOR = "+"
 SEED_BOUND = 2**31 - 1

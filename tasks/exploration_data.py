@@ -31,7 +31,10 @@ def write_exploration_data(name: str, transitions: dict[str, np.ndarray], record
     """Write dataset ``name`` (the transitions and their record, with the file's sha256); returns the tensor file."""
     from safetensors.numpy import save_file
 
-    from composable_sql.policy_io import TRANSITION_KEYS, sha256_file  # torch: imported when data are written
+    from composable_sql.storage.policy_folder import (  # torch: imported when data are written
+        TRANSITION_KEYS,
+        sha256_file,
+    )
 
     tensors, meta = _paths(name)
     DATA.mkdir(parents=True, exist_ok=True)
@@ -46,7 +49,7 @@ def load_exploration_data(name: str) -> tuple[dict[str, np.ndarray], dict]:
     from safetensors import SafetensorError
     from safetensors.numpy import load_file
 
-    from composable_sql.policy_io import TRANSITION_KEYS, sha256_file  # torch: imported when data are read
+    from composable_sql.storage.policy_folder import TRANSITION_KEYS, sha256_file  # torch: imported when data are read
 
     tensors, meta = _paths(name)
     if not tensors.is_file() or not meta.is_file():

@@ -55,7 +55,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from composable_sql.tasks.registry import TaskSpec, register_task
+from composable_sql.tasks.catalog import TaskSpec, register_task
 
 # -- swimmer-finish ---------------------------------------------------------------
 FINISH_X = 1.5

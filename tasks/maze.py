@@ -14,7 +14,7 @@ uniformly from all moves. Reward per step: ``-step_cost``, plus ``goal_reward`` 
 entering G, which terminates the episode.
 
 ``MazeEnv.mdp(alpha)`` gives the exact arrays (P[s, a, s'], R[s, a]) of this dynamics for
-``composable_sql.soft_vi``. Task names: ``maze-two-routes``, ``maze-large`` (and
+``composable_sql.maxent.soft_vi``. Task names: ``maze-two-routes``, ``maze-large`` (and
 ``-blocked`` variants that start in the changed layout), and ``maze:FILE`` for a
 user's maze file: importing this module registers a resolver for those names
 (``registry.register_resolver``), so every command that takes ``--task`` loads maze
@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium import spaces
 
 from composable_sql.errors import CsqlError
-from composable_sql.tasks.registry import TaskSpec, register_resolver, register_task
+from composable_sql.tasks.catalog import TaskSpec, register_resolver, register_task
 
 MAZE_DIR = Path(__file__).parent / "mazes"
 MAZE_PREFIX = "maze:"

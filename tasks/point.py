@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from composable_sql.tasks.registry import TaskSpec, register_task
+from composable_sql.tasks.catalog import TaskSpec, register_task
 
 TARGET_X, TARGET_Y = -5.0, 5.0
 DISC_CENTER, DISC_RADIUS, DISC_COST = np.array([-2.5, 2.5]), 1.5, 10.0

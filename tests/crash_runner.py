@@ -40,7 +40,7 @@ def _patch(point: str, n: int) -> None:
     if point == "checkpoint-write":
         import torch
 
-        import composable_sql.training as training
+        import composable_sql.training.loop as training
 
         real_save = torch.save
 
@@ -56,7 +56,7 @@ def _patch(point: str, n: int) -> None:
 
         training.torch.save = save  # the torch module: every torch.save of this process (only checkpoints here)
     elif point == "registry-save":
-        import composable_sql.policy_io as policy_io
+        import composable_sql.storage.policy_folder as policy_io
 
         real_file = policy_io.save_file
 
@@ -67,7 +67,7 @@ def _patch(point: str, n: int) -> None:
 
         policy_io.save_file = save_file
     elif point == "step":
-        from composable_sql.replay import ReplayBuffer
+        from composable_sql.learners.replay import ReplayBuffer
 
         real_add = ReplayBuffer.add
 

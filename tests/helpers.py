@@ -2,7 +2,7 @@
 
 import torch
 
-from composable_sql.sql import SQLConfig
+from composable_sql.learners.sql import SQLConfig
 
 TINY_SQL = ["hidden=32,32", "batch_size=32", "kernel_particles=8", "value_particles=8", "target_update_interval=50"]
 

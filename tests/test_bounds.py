@@ -1,4 +1,4 @@
-"""Divergences and composition bounds (composable_sql.bounds), checked exactly on tabular MDPs."""
+"""Divergences and composition bounds (composable_sql.maxent.divergence), checked exactly on tabular MDPs."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from composable_sql.bounds import (
+from composable_sql.maxent.divergence import (
     composition_gap,
     lemma1_step,
     renyi_half_direct,
@@ -20,7 +20,7 @@ from composable_sql.bounds import (
     renyi_multi_discrete,
     tabular_bounds,
 )
-from composable_sql.soft_vi import energy_policy
+from composable_sql.maxent.soft_vi import energy_policy
 
 
 def random_composition(seed: int, n_states: int, n_actions: int, n_parts: int, reward_scale: float):
@@ -119,7 +119,7 @@ def test_composition_gap_is_below_the_lemma1_step(seed: int, n: int, alpha: floa
 
 
 # ----------------------------------------------------------------------------- independent oracles
-# Written here from the definitions, with numpy only: no call into composable_sql.bounds or soft_vi.
+# Written here from the definitions, with numpy only: no call into composable_sql.maxent.divergence or soft_vi.
 
 
 def soft_values(q: np.ndarray, alpha: float) -> np.ndarray:

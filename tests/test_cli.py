@@ -417,7 +417,7 @@ def test_registry_list_of_a_missing_root_import_with_an_empty_name_and_huge_weig
     res = runner.invoke(app, ["registry", "import", str(tmp_path / "x.pt"), "--name", "", "--registry",
                               str(tmp_path / "reg")])
     assert res.exit_code == 1 and "--name must not be empty" in res.stderr, res.output
-    from composable_sql.compose import resolve_weights
+    from composable_sql.composition.qsum import resolve_weights
     from composable_sql.errors import CsqlError
 
     with pytest.raises(CsqlError, match="weights must be at most 1e"):
@@ -476,9 +476,9 @@ def test_registry_json_output_is_strict_json_for_unbounded_spaces(tmp_path):
     import gymnasium as gym
     import numpy as np
 
-    from composable_sql.policy import EnergyPolicy
-    from composable_sql.registry import Registry
-    from composable_sql.spaces import space_to_json
+    from composable_sql.models.energy_policy import EnergyPolicy
+    from composable_sql.storage.registry import Registry
+    from composable_sql.storage.spaces import space_to_json
 
     unbounded = space_to_json(gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32))
     Registry(tmp_path).save("free", EnergyPolicy(2, 2, (8,), 1.0, 0.9),

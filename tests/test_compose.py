@@ -10,9 +10,8 @@ import torch
 from torch import nn
 from typer.testing import CliRunner
 
-from composable_sql.bounds import renyi_half_importance, tabular_bounds
-from composable_sql.bounds_continuous import composition_steps_importance, fit_bound_network
-from composable_sql.compose import (
+from composable_sql.composition.bounds import composition_steps_importance, fit_bound_network
+from composable_sql.composition.qsum import (
     ComposedPolicy,
     ComposedTabularPolicy,
     WeightedQSum,
@@ -21,11 +20,12 @@ from composable_sql.compose import (
     compose_discrete,
     fit_composed_sampler,
 )
-from composable_sql.discrete_policy import TabularPolicy
 from composable_sql.errors import CsqlError
-from composable_sql.policy import EnergyPolicy
-from composable_sql.registry import Registry
-from composable_sql.soft_vi import soft_value_iteration
+from composable_sql.maxent.divergence import renyi_half_importance, tabular_bounds
+from composable_sql.maxent.soft_vi import soft_value_iteration
+from composable_sql.models.discrete_policies import TabularPolicy
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.storage.registry import Registry
 from composable_sql.tasks import make_env
 from tests.helpers import TINY_SQL
 
@@ -181,8 +181,8 @@ def test_fitted_bound_iteration_reaches_the_known_fixed_point(terminated, want_c
 
 
 def test_the_bound_report_uses_a_seeded_random_subset_of_a_large_transition_sample():
-    from composable_sql.bounds_continuous import bound_report
-    from composable_sql.replay import random_rows
+    from composable_sql.composition.bounds import bound_report
+    from composable_sql.learners.replay import random_rows
 
     policy = ComposedPolicy(2, 2, [[8], [8]], [0.5, 0.5], 1.0, 0.5, sampler_hidden=(8,))
     rng = np.random.default_rng(0)
@@ -218,7 +218,7 @@ def test_composed_entries_round_trip_through_the_registry_and_load_alone(tmp_pat
     # a fresh process, which has imported nothing but the registry, loads it from its folder alone
     np.save(tmp_path / "obs.npy", obs.numpy())
     code = (
-        "import numpy as np, torch; from composable_sql.policy_io import load_policy; "
+        "import numpy as np, torch; from composable_sql.storage.policy_folder import load_policy; "
         f"p, _ = load_policy({str(entry.path)!r}); o = np.load({str(tmp_path / 'obs.npy')!r}); "
         "print(p.act(o, deterministic=True).tolist())"
     )
@@ -274,8 +274,8 @@ def _app():
 def _assert_same_as_bench_compose_arm(reg, parents: list[str], entry: str, fit_steps: int, iterations: int) -> None:
     """``csql compose --correct`` builds the policy bench/compose_arm scores: its sequence of calls (compose, fit on
     Q_Sigma, clone, add_correction, fit on Q_Sigma - C; seed 0) on the same parents gives the same parameters."""
-    from composable_sql.compose import add_correction, clone_policy
-    from composable_sql.composition_entry import load_parent
+    from composable_sql.composition.entry import load_parent
+    from composable_sql.composition.qsum import add_correction, clone_policy
 
     loaded = [load_parent(r, reg) for r in parents]
     states = np.concatenate([p.states for p in loaded])

@@ -8,8 +8,8 @@ import numpy as np
 from typer.testing import CliRunner
 
 from composable_sql.cli.main import app
-from composable_sql.continuous_plot import curve_points, episode_outcome, plot_continuous
-from composable_sql.policy_io import load_policy
+from composable_sql.figures.continuous import curve_points, episode_outcome, plot_continuous
+from composable_sql.storage.policy_folder import load_policy
 from composable_sql.tasks import make_env
 from tests.helpers import TINY_SQL
 

@@ -1,4 +1,4 @@
-"""Divergence correction (composable_sql.correction): the recursion checked exactly on tabular MDPs."""
+"""Divergence correction (composable_sql.composition.correction): the recursion checked exactly on tabular MDPs."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from composable_sql.correction import CorrectionNetwork, correction_targets, fit_correction
+from composable_sql.composition.correction import CorrectionNetwork, correction_targets, fit_correction
 from composable_sql.errors import CsqlError
-from composable_sql.soft_vi import soft_value_iteration
+from composable_sql.maxent.soft_vi import soft_value_iteration
 
 
 def tabular_correction(P: np.ndarray, qs: list[np.ndarray], w: np.ndarray, alpha: float, gamma: float) -> np.ndarray:
@@ -104,15 +104,15 @@ def test_fit_correction_refuses_weights_not_summing_to_one() -> None:
 
 
 def _energy(seed: int):
-    from composable_sql.policy import EnergyPolicy
+    from composable_sql.models.energy_policy import EnergyPolicy
 
     torch.manual_seed(seed)
     return EnergyPolicy(2, 1, (16,), 0.5, 0.9)
 
 
 def test_a_corrected_composition_acts_on_q_sigma_minus_c_and_survives_save_and_load(tmp_path) -> None:
-    from composable_sql.compose import add_correction, clone_policy, compose
-    from composable_sql.policy_io import load_policy, save_policy
+    from composable_sql.composition.qsum import add_correction, clone_policy, compose
+    from composable_sql.storage.policy_folder import load_policy, save_policy
 
     comp = compose([_energy(1), _energy(2)], seed=0)
     obs, act = torch.randn(5, 2), torch.rand(5, 7, 1) * 2 - 1
@@ -133,7 +133,7 @@ def test_a_corrected_composition_acts_on_q_sigma_minus_c_and_survives_save_and_l
 
 
 def test_add_correction_refuses_a_sum_and_empty_transitions() -> None:
-    from composable_sql.compose import add_correction, compose
+    from composable_sql.composition.qsum import add_correction, compose
 
     with pytest.raises(CsqlError, match="summing to 1"):
         add_correction(compose([_energy(1), _energy(2)], [1.0, 1.0], seed=0), _transitions(8))
@@ -142,8 +142,8 @@ def test_add_correction_refuses_a_sum_and_empty_transitions() -> None:
 
 
 def test_finetune_refuses_a_corrected_composition_as_init() -> None:
-    from composable_sql.compose import add_correction, compose
-    from composable_sql.finetune import as_energy_policy
+    from composable_sql.composition.qsum import add_correction, compose
+    from composable_sql.training.finetune import as_energy_policy
 
     comp = compose([_energy(1), _energy(2)], seed=0)
     add_correction(comp, _transitions(32), seed=0, hidden=(8,), samples=4, iterations=1, steps_per_iteration=1)

@@ -23,14 +23,14 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-import composable_sql.policy_io as policy_io
-import composable_sql.training as training
-from composable_sql.algos import train_on_task
-from composable_sql.atomic import host_tag, temp_suffix
+import composable_sql.storage.policy_folder as policy_io
+import composable_sql.training.loop as training
 from composable_sql.cli.main import app
 from composable_sql.errors import CsqlError
-from composable_sql.policy import EnergyPolicy
-from composable_sql.registry import Registry
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.storage.atomic import host_tag, temp_suffix
+from composable_sql.storage.registry import Registry
+from composable_sql.training.algos import train_on_task
 from tests.helpers import TINY_SQL, nested_tensors
 
 REPO = Path(__file__).resolve().parents[1]
@@ -236,11 +236,11 @@ def test_a_full_disk_during_a_save_is_one_line_and_damages_nothing(tmp_path, mon
     if where == "weights":
         monkeypatch.setattr(policy_io, "save_file", full)
     elif where == "card":
-        import composable_sql.registry as registry
+        import composable_sql.storage.registry as registry
 
         monkeypatch.setattr(registry, "_set_card_version", full)
     else:
-        import composable_sql.registry as registry
+        import composable_sql.storage.registry as registry
 
         monkeypatch.setattr(registry, "_write_marker", full)
     with pytest.raises(CsqlError) as err:

@@ -19,7 +19,7 @@ from gymnasium.wrappers import NormalizeObservation, RecordEpisodeStatistics, Ti
 
 from composable_sql.errors import CsqlError
 from composable_sql.tasks import get_task, make_env, task_names
-from composable_sql.tasks.registry import COMBINED_ID
+from composable_sql.tasks.catalog import COMBINED_ID
 from tests.helpers import UNBOUNDED_WARNING
 
 CHEAP_PREFIXES = ("multigoal", "point-", "maze-")

@@ -13,9 +13,13 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from composable_sql.compose import compose_continuous
+from composable_sql.composition.qsum import compose_continuous
 from composable_sql.errors import CsqlError
-from composable_sql.finetune import (
+from composable_sql.maxent.temperature import LogLinearAlpha
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.models.networks import QNetwork
+from composable_sql.storage.registry import Registry
+from composable_sql.training.finetune import (
     FINETUNE_LEARNING_STARTS,
     Schedule,
     bank_size_schedule,
@@ -26,10 +30,6 @@ from composable_sql.finetune import (
     plan_finetune,
     run_finetune,
 )
-from composable_sql.networks import QNetwork
-from composable_sql.policy import EnergyPolicy
-from composable_sql.registry import Registry
-from composable_sql.temperature import LogLinearAlpha
 from tests.helpers import TINY_SQL
 
 runner = CliRunner()
@@ -352,7 +352,7 @@ def test_a_pt_holding_a_pickled_object_is_refused_without_running_it(reg, tmp_pa
 
 
 def test_a_discrete_init_is_refused(tmp_path):
-    from composable_sql.discrete_policy import TabularPolicy
+    from composable_sql.models.discrete_policies import TabularPolicy
 
     root = tmp_path / "r"
     card = {"kind": "trained", "action": "discrete", "algo": "soft-q", "task": "maze-two-routes", "alpha": 0.1,

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from composable_sql.compose import ComposedPolicy, compose
+from composable_sql.composition.qsum import ComposedPolicy, compose
 from composable_sql.evaluation import rollout
-from composable_sql.policy import EnergyPolicy
-from composable_sql.policy_io import load_policy, save_policy
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.storage.policy_folder import load_policy, save_policy
 
 
 def _policy(seed: int, obs_dim: int = 3, act_dim: int = 2) -> EnergyPolicy:
@@ -93,8 +93,8 @@ def test_cli_refuses_a_negative_greedy_and_greedy_on_a_discrete_policy():
     from typer.testing import CliRunner
 
     from composable_sql.cli.main import _check_greedy, app
-    from composable_sql.discrete_policy import TabularPolicy
     from composable_sql.errors import CsqlError
+    from composable_sql.models.discrete_policies import TabularPolicy
 
     res = CliRunner().invoke(app, ["eval", "no-such-entry", "--greedy", "-1"])
     assert res.exit_code != 0 and "--greedy must be between 0 and 4096" in res.output

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from composable_sql.algos import train_on_task
-from composable_sql.ddpg import DDPGConfig, DDPGLearner
-from composable_sql.replay import ReplayBuffer
-from composable_sql.sql import SoftQLearner
+from composable_sql.learners.ddpg import DDPGConfig, DDPGLearner
+from composable_sql.learners.replay import ReplayBuffer
+from composable_sql.learners.sql import SoftQLearner
+from composable_sql.training.algos import train_on_task
 from tests.helpers import TINY_SQL, tiny_sql_config
 
 
@@ -149,7 +149,7 @@ def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original
 def test_a_checkpoint_naming_a_removed_field_resumes_at_its_default_and_is_refused_at_another_value(tmp_path):
     """Fields removed since (config_docs.REMOVED_FIELDS): at the value runs now behave as, the checkpoint resumes;
     at another one it is refused in one line naming the field."""
-    from composable_sql.config_docs import REMOVED_FIELDS
+    from composable_sql.config_fields import REMOVED_FIELDS
     from composable_sql.errors import CsqlError
 
     ck = tmp_path / "ck.pt"
@@ -165,8 +165,8 @@ def test_a_checkpoint_naming_a_removed_field_resumes_at_its_default_and_is_refus
 
 
 def test_setting_a_removed_field_says_it_was_removed():
-    from composable_sql.algos import prepare
     from composable_sql.errors import CsqlError
+    from composable_sql.training.algos import prepare
 
     with pytest.raises(CsqlError, match="--set twin_q: this option was removed in issue 36"):
         prepare("multigoal", "sql", overrides=["twin_q=true"])

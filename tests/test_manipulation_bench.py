@@ -8,8 +8,8 @@ import tempfile
 import pytest
 
 import bench.manipulation as bm
-from composable_sql.sweep_peers import eval_points, run_sb3, run_sb3_sac
-from composable_sql.training import TrainConfig
+from composable_sql.sweep.peers import eval_points, run_sb3, run_sb3_sac
+from composable_sql.training.loop import TrainConfig
 
 
 def test_peer_evaluates_where_the_training_loop_does():
@@ -50,7 +50,7 @@ def test_the_sweep_is_tasks_x_seeds_x_ours_and_sac_with_the_evaluation_asked_for
     assert lines[-1].startswith("8 trials")
     trials = [ln.split(maxsplit=1)[1] for ln in lines if " | " in ln]
     assert trials[0] == "mw/reach-v3 | sql | seed 0" and trials[-1] == "reach-left | sb3-sac | seed 1"
-    from composable_sql.sweep_plan import build_plan
+    from composable_sql.sweep.plan import build_plan
 
     opts = bm.sweep_options(bm.argparse.Namespace(tasks="mw/reach-v3", seeds="3", steps=None, eval_every=None,
                                                   eval_episodes=20))

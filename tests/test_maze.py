@@ -152,7 +152,7 @@ def test_mdp_matches_sampled_dynamics_with_slip():
 
 
 def test_mdp_rows_are_distributions_and_terminal_cells_have_zero_soft_value():
-    from composable_sql.soft_vi import soft_value_iteration
+    from composable_sql.maxent.soft_vi import soft_value_iteration
 
     env = MazeEnv("two_routes")
     P, R = env.mdp(alpha=0.05)

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from composable_sql.cli.main import app
-from composable_sql.soft_vi import soft_value_iteration
+from composable_sql.maxent.soft_vi import soft_value_iteration
 from composable_sql.tasks.maze import MazeEnv, parse_maze
 
 runner = CliRunner()

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from composable_sql.spaces import space_to_json
+from composable_sql.storage.spaces import space_to_json
 from composable_sql.tasks import get_task, make_env
-from composable_sql.tasks.metaworld_variants import (
+from composable_sql.tasks.metaworld.variants import (
     LEFT_GOAL_HIGH,
     LEFT_GOAL_LOW,
     POINT_GOALS,

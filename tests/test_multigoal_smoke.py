@@ -15,9 +15,9 @@ the distance terms): the trained policy (seed 0: about -450) against uniform ran
 import numpy as np
 import torch
 
-from composable_sql.algos import train_on_task
 from composable_sql.evaluation import rollout, summarize
 from composable_sql.tasks import make_env
+from composable_sql.training.algos import train_on_task
 
 EVAL = {"eval_every": 3000, "eval_episodes": 50, "warmup_steps": 500, "learning_starts": 500}
 

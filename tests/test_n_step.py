@@ -6,13 +6,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from composable_sql.algos import train_on_task
-from composable_sql.cards import trained_card
-from composable_sql.config_docs import apply_overrides, validate_config
+from composable_sql.config_fields import apply_overrides, validate_config
 from composable_sql.errors import CsqlError
-from composable_sql.replay import ReplayBuffer
-from composable_sql.sql import SoftQLearner
+from composable_sql.learners.replay import ReplayBuffer
+from composable_sql.learners.sql import SoftQLearner
+from composable_sql.storage.cards import trained_card
 from composable_sql.tasks import get_task, make_env
+from composable_sql.training.algos import train_on_task
 from tests.helpers import TINY_SQL, tiny_sql_config
 
 
@@ -106,7 +106,7 @@ def test_n_step_training_runs_end_to_end_and_takes_another_path_than_one_step():
 
 def test_metaworld_tasks_default_to_5_step_targets_and_other_learners_ignore_it():
     pytest.importorskip("metaworld")
-    from composable_sql.algos import prepare
+    from composable_sql.training.algos import prepare
 
     cfg = prepare("mw/reach-v3", "sql", steps=10)[2]
     assert (cfg.n_step, cfg.n_step_decay_steps, cfg.gamma) == (5, 30_000, 0.95)
@@ -120,7 +120,7 @@ def test_metaworld_tasks_default_to_5_step_targets_and_other_learners_ignore_it(
 
 
 def test_n_step_decays_linearly_to_one_and_the_learner_follows_it():
-    from composable_sql.sql import n_step_at
+    from composable_sql.learners.sql import n_step_at
 
     assert [n_step_at(5, 100, t) for t in (0, 12, 13, 50, 99, 100, 10_000)] == [5, 5, 4, 3, 1, 1, 1]
     assert n_step_at(5, 0, 10_000) == 5  # no decay
@@ -133,7 +133,7 @@ def test_n_step_decays_linearly_to_one_and_the_learner_follows_it():
 
 
 def test_reward_centering_subtracts_the_running_mean_per_step_of_the_window():
-    from composable_sql.soft_value import batch_reward_mean, centered_return
+    from composable_sql.maxent.soft_value import batch_reward_mean, centered_return
 
     gamma = 0.9
     rew = torch.tensor([3.0, 3.0 + 0.9 * 3.0, 1.0])  # 1-, 2- and 1-step returns of rewards 3, 3 and 1

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from composable_sql.errors import CsqlError
-from composable_sql.policy import EnergyPolicy
-from composable_sql.policy_io import (
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.storage.policy_folder import (
     CARD_FILE,
     STATES_FILE,
     WEIGHTS_FILE,
@@ -82,7 +82,7 @@ def test_existing_folder_is_not_overwritten_without_asking(tmp_path):
 
 
 def test_nan_weights_are_never_written_and_json_output_is_strict(tmp_path):
-    from composable_sql.policy_io import strict_json
+    from composable_sql.storage.policy_folder import strict_json
 
     policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
     with torch.no_grad():
@@ -105,7 +105,7 @@ def test_replay_payloads_with_valid_hashes_but_bad_content_fail_verify_in_one_li
     """A hand-made payload whose sha256 was written into the card still has to be a sample of this policy."""
     from safetensors.torch import save_file
 
-    from composable_sql.policy_io import TRANSITIONS_FILE, sha256_file
+    from composable_sql.storage.policy_folder import TRANSITIONS_FILE, sha256_file
 
     rng = np.random.default_rng(0)
     trans = {"obs": rng.normal(size=(10, 3)), "act": rng.normal(size=(10, 2)), "next_obs": rng.normal(size=(10, 3)),
@@ -133,8 +133,8 @@ def test_replay_payloads_with_valid_hashes_but_bad_content_fail_verify_in_one_li
 def test_infinite_weights_are_refused_on_save_and_on_load_but_tabular_tables_may_hold_minus_inf(tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from composable_sql.discrete_policy import TabularPolicy
-    from composable_sql.policy_io import sha256_file
+    from composable_sql.models.discrete_policies import TabularPolicy
+    from composable_sql.storage.policy_folder import sha256_file
 
     policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
     with torch.no_grad():
@@ -203,7 +203,7 @@ def test_a_card_naming_removed_fields_at_their_defaults_loads_and_acts_as_saved(
     ("soft-dqn", "fourier", 2, "fourier=2"),
 ])
 def test_a_card_naming_a_removed_field_at_another_value_is_refused_in_one_line(tmp_path, algo, field, value, shown):
-    from composable_sql.policy_pt import export_pt, policy_from_pt
+    from composable_sql.storage.policy_file import export_pt, policy_from_pt
 
     good = save_policy(tmp_path / "good", make_policy(), _old_card(algo))
     pt = export_pt(good, tmp_path / "p.pt")
@@ -228,7 +228,7 @@ def test_eval_and_finetune_take_the_golden_card_and_refuse_it_with_a_removed_opt
     from typer.testing import CliRunner
 
     from composable_sql.cli.main import app
-    from composable_sql.finetune import plan_finetune
+    from composable_sql.training.finetune import plan_finetune
 
     golden = json.loads((GOLDEN_ENTRY / CARD_FILE).read_text())["config"]["learner"]
     assert {"value_proposal", "bandwidth_floor", "squash_correction", "grad_clip"} <= set(golden)

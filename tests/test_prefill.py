@@ -10,9 +10,9 @@ import torch
 from typer.testing import CliRunner
 
 from composable_sql.errors import CsqlError
-from composable_sql.prefill import check_prefill_run, relabelled
-from composable_sql.replay import ReplayBuffer
+from composable_sql.learners.replay import ReplayBuffer
 from composable_sql.tasks import get_task, make_env
+from composable_sql.training.prefill import check_prefill_run, relabelled
 from tests.helpers import TINY_SQL
 
 runner = CliRunner()
@@ -99,7 +99,7 @@ def test_an_unknown_prefill_source_is_one_line(explore_registry):
 
 
 def test_prefill_with_resume_is_refused():
-    from composable_sql.algos import train_on_task
+    from composable_sql.training.algos import train_on_task
 
     rows = {"obs": np.zeros((1, 12)), "act": np.zeros((1, 3)), "rew": np.zeros(1), "next_obs": np.zeros((1, 12)),
             "terminated": np.zeros(1)}
@@ -143,7 +143,7 @@ def test_prefill_from_another_simulator_setup_is_refused(explore_registry, tmp_p
 
 
 def test_prefill_between_arm_family_tasks_and_their_combinations_shares_dynamics():
-    from composable_sql.prefill import check_same_dynamics
+    from composable_sql.training.prefill import check_same_dynamics
 
     for source in ("explore", "reach-left", "push-forward", "reach-left+avoid-obstacle"):
         check_same_dynamics(source, get_task("avoid-obstacle"), "x")

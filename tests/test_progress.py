@@ -7,8 +7,8 @@ import time
 
 from rich.console import Console
 
-from composable_sql.algos import train_on_task
-from composable_sql.progress import LOG_TICKS, stats_text, training_progress
+from composable_sql.training.algos import train_on_task
+from composable_sql.training.progress import LOG_TICKS, stats_text, training_progress
 from tests.helpers import TINY_SQL
 
 

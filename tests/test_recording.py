@@ -18,7 +18,9 @@ from typer.testing import CliRunner
 
 from composable_sql.errors import CsqlError
 from composable_sql.evaluation import rollout
-from composable_sql.mujoco_scene import (
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.recording.recorder import PeriodicRecorder, default_recording_path, record_rollouts
+from composable_sql.recording.recorder.mujoco_scene import (
     GEOM_BOX,
     GEOM_CAPSULE,
     GEOM_MESH,
@@ -30,9 +32,7 @@ from composable_sql.mujoco_scene import (
     wxyz_to_xyzw,
     z_to_axis_xyzw,
 )
-from composable_sql.policy import EnergyPolicy
-from composable_sql.recording import PeriodicRecorder, default_recording_path, record_rollouts
-from composable_sql.registry import load_any
+from composable_sql.storage.registry import load_any
 from composable_sql.tasks import make_env
 from tests.helpers import TINY_SQL
 
@@ -459,7 +459,7 @@ def test_video_frames_are_recorded_per_step(tmp_path):
     """In a fresh process with MUJOCO_GL=egl (MuJoCo picks its GL backend when first imported)."""
     path = tmp_path / "video.rrd"
     code = ("import rerun as rr; rr.set_strict_mode(True); "
-            "from tests.test_recording import _BoxEnv, _box_policy; from composable_sql.recording import "
+            "from tests.test_recording import _BoxEnv, _box_policy; from composable_sql.recording.recorder import "
             f"record_rollouts; record_rollouts(_box_policy(), _BoxEnv, 1, 0, {str(path)!r}, video=True)")
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
@@ -754,8 +754,8 @@ def test_the_arm_scene_in_view_is_the_workspace_not_the_arena_walls():
     """The 3-D view's default camera frames the bounding box of what the view shows (issue 42: robosuite's
     arena walls, a room around everything, filled the view as one grey box): the drawn geoms in view at the
     reset pose and the markers lie within a box not much bigger than the workspace; the walls do not."""
-    from composable_sql.recording import SCENE_CONTENTS
-    from composable_sql.tasks.robosuite_tasks import COLUMN_XY, TABLE_TOP, WORKSPACE
+    from composable_sql.recording.recorder import SCENE_CONTENTS
+    from composable_sql.tasks.robosuite.arm_family import COLUMN_XY, TABLE_TOP, WORKSPACE
 
     env, _ = _arm_env_and_policy("reach-left")
     env.reset(seed=0)

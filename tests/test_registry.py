@@ -17,11 +17,11 @@ import torch
 from typer.testing import CliRunner
 
 from composable_sql.cli.main import app
-from composable_sql.discrete_policy import CoordQPolicy, TabularPolicy
 from composable_sql.errors import CsqlError
-from composable_sql.policy import EnergyPolicy
-from composable_sql.policy_io import STATES_FILE, WEIGHTS_FILE, load_replay_states
-from composable_sql.registry import (
+from composable_sql.models.discrete_policies import CoordQPolicy, TabularPolicy
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.storage.policy_folder import STATES_FILE, WEIGHTS_FILE, load_replay_states
+from composable_sql.storage.registry import (
     MAX_ENTRY_BYTES,
     Registry,
     default_root,
@@ -207,8 +207,8 @@ def test_state_sample_is_cut_so_the_entry_stays_under_the_limit(tmp_path):
 
 
 def test_an_oversized_transition_sample_is_cut_to_random_rows_and_the_states_get_the_rest(tmp_path):
-    from composable_sql.policy_io import load_replay_transitions
-    from composable_sql.registry import TRANSITION_SHARE
+    from composable_sql.storage.policy_folder import load_replay_transitions
+    from composable_sql.storage.registry import TRANSITION_SHARE
 
     small = Registry(tmp_path / "r", max_entry_bytes=260_000)
     policy = energy()
@@ -285,8 +285,8 @@ WRITER = """
     import sys, time, torch
     from pathlib import Path
     torch.set_num_threads(1)
-    from composable_sql.policy import EnergyPolicy
-    from composable_sql.registry import Registry
+    from composable_sql.models.energy_policy import EnergyPolicy
+    from composable_sql.storage.registry import Registry
     reg = Registry({root!r})
     policies = []
     for i in range(20):
@@ -325,16 +325,16 @@ def test_two_processes_saving_20_times_each_leave_40_valid_entries(tmp_path):
 
 PAUSE_IN = {
     # after weights.safetensors is written, before the card: the payload phase
-    "payload": ("composable_sql.policy_io", "save_file"),
+    "payload": ("composable_sql.storage.policy_folder", "save_file"),
     # after a version is chosen, under the lock, before the rename
-    "lock": ("composable_sql.registry", "_set_card_version"),
+    "lock": ("composable_sql.storage.registry", "_set_card_version"),
 }
 
 KILLED = """
     import importlib, time, torch
     torch.set_num_threads(1)
-    from composable_sql.policy import EnergyPolicy
-    from composable_sql.registry import Registry
+    from composable_sql.models.energy_policy import EnergyPolicy
+    from composable_sql.storage.registry import Registry
     mod = importlib.import_module({module!r})
     orig = getattr(mod, {attr!r})
     def paused(*a, **k):
@@ -369,8 +369,8 @@ def test_sigkill_in_the_middle_of_a_save_leaves_no_partial_entry(tmp_path, phase
 LOOPER = """
     import torch
     torch.set_num_threads(1)
-    from composable_sql.policy import EnergyPolicy
-    from composable_sql.registry import Registry
+    from composable_sql.models.energy_policy import EnergyPolicy
+    from composable_sql.storage.registry import Registry
     reg = Registry({root!r})
     policy = EnergyPolicy(2, 2, (512, 512), 1.0, 0.9)
     while True:
@@ -587,7 +587,7 @@ def test_golden_entry_keeps_loading_and_acting_the_same():
 
 def test_a_card_never_makes_load_import_a_module_outside_composable_sql(reg, tmp_path, monkeypatch):
     entry = reg.save("a", energy(), {"kind": "trained"})
-    assert reg.show("a")["policy_module"] == "composable_sql.policy"
+    assert reg.show("a")["policy_module"] == "composable_sql.models.energy_policy"
     (tmp_path / "csql_marker_mod.py").write_text(f"open({str(tmp_path / 'imported')!r}, 'w')\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     card = json.loads((entry.path / "card.json").read_text())
@@ -599,7 +599,7 @@ def test_a_card_never_makes_load_import_a_module_outside_composable_sql(reg, tmp
 
 
 def test_a_transition_sample_travels_with_the_entry_and_its_pt(reg, tmp_path):
-    from composable_sql.policy_io import TRANSITIONS_FILE, load_replay_transitions
+    from composable_sql.storage.policy_folder import TRANSITIONS_FILE, load_replay_transitions
 
     rng = np.random.default_rng(0)
     trans = {"obs": states(30), "act": states(30, seed=1), "next_obs": states(30, seed=2),
@@ -621,7 +621,7 @@ def test_a_pt_whose_replay_states_do_not_fit_the_policy_is_refused_on_import(reg
     """The shape checks of a folder's payloads apply to a .pt export too (the hash alone does not make it fit)."""
     import hashlib
 
-    from composable_sql.policy_pt import safetensors_bytes
+    from composable_sql.storage.policy_file import safetensors_bytes
 
     policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
     reg.save("ok", policy, {"kind": "trained", "task": "x"}, states(10, 2))

@@ -27,9 +27,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from composable_sql.algos import train_on_task
 from composable_sql.cli.main import app
 from composable_sql.tasks import make_env
+from composable_sql.training.algos import train_on_task
 from tests.helpers import nested_tensors
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,7 +120,7 @@ def test_a_run_resumed_from_a_periodic_mid_episode_checkpoint_is_bit_exact(tmp_p
     stopped = torch.load(tmp_path / "ck.ckpt", weights_only=True)
     assert (_loop(stopped)["t"], _loop(stopped)["ep_len"], len(stopped["ep_actions"])) == (140, 20, 20)
     if case in ("n-step", "all"):
-        from composable_sql.sql import n_step_at
+        from composable_sql.learners.sql import n_step_at
 
         assert n_step_at(4, 200, stopped["learner"]["updates"]) > 1  # the resumed updates sample n-step windows
     if case in ("centering", "all"):
@@ -148,7 +148,7 @@ def init_entry(tmp_path_factory) -> Path:
 def test_a_finetune_with_n_step_targets_and_centering_resumed_mid_episode_is_bit_exact(init_entry, tmp_path):
     """csql finetune's loop (alpha annealing, a shrinking noise bank) with n-step targets and reward centering:
     point-reach-up (horizon 30), stopped at 150, resumed from the step-140 checkpoint."""
-    from composable_sql.finetune import plan_finetune, run_finetune
+    from composable_sql.training.finetune import plan_finetune, run_finetune
 
     def plan():
         return plan_finetune("point-reach-left", "point-reach-up", steps=180, seed=2, alpha_final=0.01,

@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 
 from composable_sql.errors import CsqlError
 from composable_sql.tasks import get_task, make_env
-from composable_sql.tasks import robosuite_tasks as rt
+from composable_sql.tasks.robosuite import arm_family as rt
 from tests.helpers import UNBOUNDED_WARNING
 
 FAMILY = list(rt.FAMILY)
@@ -242,7 +242,7 @@ def test_task_specs_declare_defaults_and_metrics():
 def test_reach_and_avoid_entries_store_most_of_their_prefilled_replay_by_default():
     """csql compose --correct fits C on the parents' stored transitions: with the explore pre-fill, avoid-obstacle's
     and reach-right's / reach-forward's whole replays, a random 25 000 of reach-left's 31 000 (what was measured)."""
-    from composable_sql.algos import prepare
+    from composable_sql.training.algos import prepare
 
     prefill = get_task("explore").default_steps
     for name in ("reach-left", "reach-right", "reach-forward", "avoid-obstacle", "reach-left+avoid-obstacle"):

@@ -10,9 +10,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from composable_sql.algos import train_on_task
 from composable_sql.cli.main import app
-from composable_sql.soft_dqn import FOURIER, SoftDQNConfig, SoftDQNLearner
+from composable_sql.learners.soft_dqn import FOURIER, SoftDQNConfig, SoftDQNLearner
+from composable_sql.training.algos import train_on_task
 
 runner = CliRunner()
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from composable_sql.soft_value import (
+from composable_sql.maxent.soft_value import (
     sample_uniform_actions,
     soft_bellman_target,
     soft_value_discrete,

@@ -1,4 +1,4 @@
-"""Exact tabular soft value iteration and (soft) policy evaluation (composable_sql.soft_vi)."""
+"""Exact tabular soft value iteration and (soft) policy evaluation (composable_sql.maxent.soft_vi)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from composable_sql import soft_vi
-from composable_sql.soft_vi import (
+from composable_sql.maxent import soft_vi
+from composable_sql.maxent.soft_vi import (
     ConvergenceWarning,
     SoftSolution,
     policy_evaluation,

@@ -29,7 +29,7 @@ def registry(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("ref", ENTRIES)
 def test_an_entry_written_before_the_move_loads_and_acts_as_then(registry, ref):
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     policy, card = Registry(registry).load(ref)
     want = EXPECTED[ref]
@@ -38,14 +38,14 @@ def test_an_entry_written_before_the_move_loads_and_acts_as_then(registry, ref):
 
 
 def test_the_stored_registry_verifies(registry):
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     checks = Registry(registry).verify()
     assert len(checks) == len(ENTRIES) and all(ok for _, ok, _ in checks), checks
 
 
 def test_a_pt_export_written_before_the_move_imports_and_acts_as_its_entry():
-    from composable_sql.policy_pt import policy_from_pt
+    from composable_sql.storage.policy_file import policy_from_pt
 
     policy, card, *_ = policy_from_pt(HERE / "point-reach-left.pt")
     assert card["task"] == "point-reach-left"
@@ -54,7 +54,7 @@ def test_a_pt_export_written_before_the_move_imports_and_acts_as_its_entry():
 
 
 def test_a_checkpoint_written_before_the_move_resumes(tmp_path):
-    from composable_sql.algos import train_on_task
+    from composable_sql.training.algos import train_on_task
 
     ck = tmp_path / "checkpoint.pt"
     shutil.copy2(HERE / "checkpoint.pt", ck)

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import torch
 
-from composable_sql.networks import Sampler
-from composable_sql.svgd import amortized_svgd_loss, rbf_kernel, split_particles, svgd_direction
+from composable_sql.maxent.svgd import amortized_svgd_loss, rbf_kernel, split_particles, svgd_direction
+from composable_sql.models.networks import Sampler
 
 
 def numpy_svgd(fixed, score, updated):

@@ -49,7 +49,7 @@ def _events(out: Path) -> list[dict]:
 def _weights(registry: Path, ref: str) -> dict:
     from safetensors.torch import load_file
 
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     return load_file(str(Registry(registry).resolve(ref) / "weights.safetensors"))
 
@@ -66,7 +66,7 @@ def _metrics(curve: list[dict]) -> list[tuple]:
 
 @pytest.fixture(scope="module")
 def ray_session():
-    from composable_sql.sweep_runner import start_local_ray
+    from composable_sql.sweep.runner import start_local_ray
 
     temp = tempfile.mkdtemp(prefix="csqlt-")  # short: Ray's socket paths live under it
     start_local_ray(2, temp)
@@ -125,7 +125,7 @@ def test_toml_config_gives_the_same_trials_as_flags(tmp_path):
 
 
 def test_entry_names_never_collide():
-    from composable_sql.sweep_grid import expand
+    from composable_sql.sweep.grid import expand
 
     trials = expand(["mw/reach-v3"], ["sql"], [0], [("value_proposal", ["x y", "x-y"]), ("qf_lr", ["1e-3"])], [],
                     None)  # both values make the slug x-y: a hash of the setting tells them apart
@@ -137,7 +137,7 @@ def test_entry_names_never_collide():
 
 
 def test_report_pairs_seeds_and_pools_tasks():
-    from composable_sql.sweep_report import build_report
+    from composable_sql.sweep.report import build_report
 
     def run(task, setting, seed, success):
         curve = [{"step": 10, "success_rate": success / 2, "mean_return": -1.0},
@@ -157,7 +157,7 @@ def test_report_pairs_seeds_and_pools_tasks():
 
 
 def test_iqm_is_scipy_trim_mean():
-    from composable_sql.sweep_stats import iqm
+    from composable_sql.sweep.stats import iqm
 
     rng = np.random.default_rng(0)
     for n in range(1, 21):
@@ -166,7 +166,7 @@ def test_iqm_is_scipy_trim_mean():
 
 
 def test_bootstrap_matches_scipy_percentile():
-    from composable_sql.sweep_stats import bootstrap_ci
+    from composable_sql.sweep.stats import bootstrap_ci
 
     rng = np.random.default_rng(1)
     x, y = rng.normal(0.5, 0.2, size=10), rng.normal(-3.0, 2.0, size=7)
@@ -187,7 +187,7 @@ def test_bootstrap_matches_scipy_percentile():
 
 
 def test_paired_difference_pairs_seeds():
-    from composable_sql.sweep_stats import paired_difference
+    from composable_sql.sweep.stats import paired_difference
 
     d = paired_difference([{0: 1.0, 1: 2.0, 2: 5.0}], [{0: 0.5, 1: 1.0, 3: 9.0}], n_resamples=1000)
     assert d["n"] == 2 and d["mean"] == pytest.approx(0.75) and 0.5 <= d["ci_low"] <= d["ci_high"] <= 1.0
@@ -197,7 +197,7 @@ def test_paired_difference_pairs_seeds():
 def test_sweep_trials_equal_plain_train_on_task_runs(sweep_a):
     import torch
 
-    from composable_sql.algos import train_on_task
+    from composable_sql.training.algos import train_on_task
 
     results = json.loads((sweep_a / "results.json").read_text())
     assert results["complete"] and len(results["runs"]) == 4
@@ -250,7 +250,7 @@ def _tune_state(out: Path) -> dict[str, tuple[str, int]]:
     evaluation ahead of the checkpoint a restore uses."""
     from ray.tune.trainable.metadata import _TrainingRunMetadata
 
-    from composable_sql.sweep_grid import Trial
+    from composable_sql.sweep.grid import Trial
 
     files = sorted((out / "tune").glob("experiment_state-*.json"), key=lambda f: f.stat().st_mtime)
     try:
@@ -328,8 +328,8 @@ def test_killed_driver_resumes_with_the_same_command(sweep_a, ray_session, tmp_p
 
 
 def test_four_trials_save_into_one_registry_at_once(ray_session, tmp_path):
-    from composable_sql.registry import Registry
-    from composable_sql.sweep_grid import expand
+    from composable_sql.storage.registry import Registry
+    from composable_sql.sweep.grid import expand
 
     trials = expand(["multigoal"], ["sql"], [0, 1], [("alpha", ["1", "10"])], ["eval_episodes=1", *TINY_SQL], 40)
     registry, gate = tmp_path / "registry", tmp_path / "gate"
@@ -337,9 +337,9 @@ def test_four_trials_save_into_one_registry_at_once(ray_session, tmp_path):
 
     @ray.remote(num_cpus=0.5)
     def train_and_save(trial_dict: dict) -> tuple[str, float]:
-        from composable_sql.algos import train_on_task
-        from composable_sql.sweep_grid import Trial
-        from composable_sql.sweep_trial import save_trial_entry
+        from composable_sql.sweep.grid import Trial
+        from composable_sql.sweep.trial import save_trial_entry
+        from composable_sql.training.algos import train_on_task
 
         trial = Trial.from_dict(trial_dict)
         out = train_on_task(trial.task, trial.algo, trial.steps, trial.seed, None, trial.overrides)
@@ -387,7 +387,7 @@ def finetune_sweep(finetune_registry, tmp_path_factory):
 
 def test_finetune_dry_run_names_each_init(finetune_registry, tmp_path):
     pt = tmp_path / "init.pt"
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     Registry(finetune_registry).export(FT_INIT, pt)
     res = runner.invoke(app, finetune_args(finetune_registry, tmp_path / "d", f"multigoal-sql-alpha10-s1,{pt},scratch",
@@ -421,9 +421,9 @@ def test_finetune_bad_input_is_one_line_before_any_trial(finetune_registry, tmp_
 def test_finetune_sweep_trials_equal_plain_finetune_calls(finetune_sweep, finetune_registry):
     import torch
 
-    from composable_sql.algos import train_on_task
-    from composable_sql.finetune import plan_finetune, run_finetune
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
+    from composable_sql.training.algos import train_on_task
+    from composable_sql.training.finetune import plan_finetune, run_finetune
 
     results = json.loads((finetune_sweep / "results.json").read_text())
     assert results["complete"] and [r["setting"] for r in results["runs"]] == [

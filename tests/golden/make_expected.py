@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from composable_sql.registry import Registry
+from composable_sql.storage.registry import Registry
 
 HERE = Path(__file__).parent
 REF = "golden-multigoal@1"

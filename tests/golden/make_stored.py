@@ -38,7 +38,7 @@ def actions(policy, task: str, steps: int = 5) -> list:
 
 
 def main() -> None:
-    from composable_sql.registry import Registry
+    from composable_sql.storage.registry import Registry
 
     reg = Registry(HERE / "registry")
     out = {}

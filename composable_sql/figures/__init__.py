@@ -1,0 +1,2 @@
+"""Figures: the multi-goal picture, maze values, continuous paths and learning curves.
+"""

@@ -1,0 +1,1 @@
+"""Meta-World tasks: every v3 task by name and the reach variants for fine-tuning."""

@@ -1,0 +1,1 @@
+"""robosuite tasks: the composable arm family and the standard ``rs/<Env>`` tasks."""
