@@ -129,7 +129,7 @@ def main() -> None:
                     help="also evaluate ours' trained entries at the end acting best-of-N by Q (default 0: off)")
     add_sweep_args(ap, "manipulation")
     args = ap.parse_args()
-    from composable_sql.cli.main import MAX_GREEDY
+    from composable_sql.cli.common import MAX_GREEDY
 
     if not 0 <= args.greedy <= MAX_GREEDY:
         raise SystemExit(f"error: --greedy must be between 0 and {MAX_GREEDY} (got {args.greedy})")

@@ -30,11 +30,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import command, machine  # noqa: E402
-from composable_sql.learners.tabular import TabularLearner, train_tabular
+from composable_sql.learners.tabular import TabularLearner
 from composable_sql.maxent.soft_vi import soft_value_iteration
 from composable_sql.tasks import get_task, make_env
 from composable_sql.tasks.maze import shortest_path_length, transition_table
 from composable_sql.training.loop import TrainConfig
+from composable_sql.training.tabular_loop import train_tabular
 
 ROOT = Path(__file__).resolve().parent
 

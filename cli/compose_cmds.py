@@ -45,14 +45,15 @@ def compose(
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
 ):
     """Compose entries by adding their soft Q-functions; store a `composed` entry with a bound report."""
-    from composable_sql.cli.checks import check_registry_root, check_seed
-    from composable_sql.cli.main import _threads
+    from composable_sql.cli.checks import check_seed
+    from composable_sql.cli.common import threads
     from composable_sql.composition.entry import compose_entry, load_parent
     from composable_sql.composition.qsum import parse_weights
+    from composable_sql.storage.paths import check_registry_root
     from composable_sql.storage.registry import entry_name_for_task
     from composable_sql.training.algos import resolve_device
 
-    _threads(threads)
+    threads(threads)
     check_seed(seed)
     if len(parents) < 2:
         raise CsqlError(f"compose needs at least two entries (got {len(parents)})")
@@ -162,6 +163,6 @@ def _summary(card: dict, entry, eval_episodes: int = 1) -> None:
 
 def register(app: typer.Typer) -> None:
     """Add ``compose`` to the ``csql`` app."""
-    from composable_sql.cli.main import cli_errors
+    from composable_sql.cli.common import cli_errors
 
     app.command("compose")(cli_errors(compose))

@@ -44,11 +44,11 @@ def solve(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing -o file or policy folder.")] = False,
 ):
     """Exact soft value iteration on a maze: print (or save) the soft-optimal policy."""
-    from composable_sql.cli.main import _task_name
+    from composable_sql.cli.common import task_name
     from composable_sql.figures.maze import arrow_grid, plot_maze_values
     from composable_sql.maxent.soft_vi import soft_value_iteration
 
-    task = _task_name(task, maze, default="maze-two-routes")
+    task = task_name(task, maze, default="maze-two-routes")
     spec, env = _maze_env(task)
     alpha = spec.default_alpha if alpha is None else alpha
     if not 0 <= alpha < float("inf"):
@@ -62,7 +62,7 @@ def solve(
 
         check_policy_out(output, overwrite, "-o")
     if output is not None:
-        from composable_sql.cli.checks import check_new_file, check_writable
+        from composable_sql.storage.paths import check_new_file, check_writable
 
         if output.suffix:
             check_new_file(output, "-o", overwrite)
@@ -132,6 +132,6 @@ def _save_solution(path: Path, spec, env, sol, alpha: float, gamma: float, tol: 
 
 def register(app: typer.Typer) -> None:
     """Add the discrete commands to the ``csql`` app."""
-    from composable_sql.cli.main import cli_errors
+    from composable_sql.cli.common import cli_errors
 
     app.command("solve")(cli_errors(solve))

@@ -60,13 +60,14 @@ def finetune(
         help="Write a Rerun recording of one evaluation episode every K env steps (0: off).")] = 0,
 ):
     """Fine-tune a pretrained policy (soft, DDPG or composed) on a task, annealing alpha; save a `finetuned` entry."""
-    from composable_sql.cli.checks import check_registry_root, check_seed
-    from composable_sql.cli.main import _check_checkpoint, _print_metrics, _recorder, _threads
+    from composable_sql.cli.checks import check_seed
+    from composable_sql.cli.common import check_checkpoint, print_metrics, recorder, threads
+    from composable_sql.storage.paths import check_registry_root
     from composable_sql.storage.registry import validate_name
     from composable_sql.training.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
     from composable_sql.training.progress import training_progress
 
-    _threads(threads)
+    threads(threads)
     for name, val, low in (("eval-every", eval_every, 0), ("eval-episodes", eval_episodes, 1),
                            ("checkpoint-every", checkpoint_every, 0)):
         if val is not None and val < low:
@@ -75,7 +76,7 @@ def finetune(
         from composable_sql.training.loop import check_checkpoint_file
 
         check_checkpoint_file(resume)  # garbage is one line now, before any warning or note
-    _check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
+    check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
     check_seed(seed)
     if entry_name is not None and not entry_name.strip():
         raise CsqlError("--name must not be empty")
@@ -94,7 +95,7 @@ def finetune(
         )
     for note in plan.init.notes:
         err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
-    on_eval = _recorder(record_every, task, plan.spec, name, tcfg)
+    on_eval = recorder(record_every, task, plan.spec, name, tcfg)
     run = {"checkpoint": checkpoint, "resume": resume, "on_eval": on_eval}
     try:
         if quiet:
@@ -111,7 +112,7 @@ def finetune(
     card = finetuned_card(plan, out, command)
     entry = reg.save(name, out.policy, card, out.replay_states, out.replay_transitions)
     shown_init = plan.init.parent.get("ref") or plan.init.ref
-    _print_metrics(out.result.final, f"fine-tuned {shown_init} on {task} after {out.result.steps} steps")
+    print_metrics(out.result.final, f"fine-tuned {shown_init} on {task} after {out.result.steps} steps")
     bank = "" if sch.noise_samples is None else \
         f", noise bank {sch.noise_samples} -> {sch.noise_samples_final or sch.noise_samples}"
     out_console.print(f"schedule: alpha {sch.alpha_start:g} -> {sch.alpha_final:g} over {sch.anneal_steps} "
@@ -123,6 +124,6 @@ def finetune(
 
 def register(app: typer.Typer) -> None:
     """Add ``finetune`` to the ``csql`` app."""
-    from composable_sql.cli.main import cli_errors
+    from composable_sql.cli.common import cli_errors
 
     app.command("finetune")(cli_errors(finetune))

@@ -31,7 +31,7 @@ def _errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from composable_sql.cli.main import cli_errors
+        from composable_sql.cli.common import cli_errors
 
         return cli_errors(fn)(*args, **kwargs)
 
@@ -41,7 +41,7 @@ def _errors(fn):
 def _registry(root: Path | None, write: bool = False):
     """The registry of ``--registry``; an explicit root that is not a folder is refused for reading (a typo in
     the path is not an empty registry), and, for writing, one that could not be created."""
-    from composable_sql.cli.checks import check_registry_root
+    from composable_sql.storage.paths import check_registry_root
 
     reg = check_registry_root(root, write)  # a file is named as one
     if root is not None and not write and not root.is_dir():
@@ -168,7 +168,7 @@ def export_cmd(
     registry: RegistryOpt = None,
 ):
     """Write an entry as one .pt file (plain tensors and strings; torch.load(weights_only=True))."""
-    from composable_sql.cli.checks import check_writable
+    from composable_sql.storage.paths import check_writable
 
     reg = _registry(registry)
     card = reg.show(ref)

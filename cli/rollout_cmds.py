@@ -52,15 +52,16 @@ def rollout(
     registry: RegistryLookupOpt = None,
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
-    from composable_sql.cli.checks import check_seed, check_writable
-    from composable_sql.cli.main import _check_greedy, _check_greedy_flag, _load, _threads, acting_greedy
+    from composable_sql.cli.checks import check_seed
+    from composable_sql.cli.common import acting_greedy, check_greedy, check_greedy_flag, load, threads
     from composable_sql.recording.recorder import check_recordable, default_recording_path, record_rollouts
+    from composable_sql.storage.paths import check_writable
     from composable_sql.storage.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
 
     if video:  # before anything imports mujoco, which picks its GL backend on import
         os.environ.setdefault("MUJOCO_GL", "egl")
-    _threads(threads)
+    threads(threads)
     if episodes < 1:
         raise CsqlError(f"--episodes must be >= 1 (got {episodes})")
     check_seed(seed)
@@ -68,7 +69,7 @@ def rollout(
         raise CsqlError(f"--divergence-every must be >= 0 (got {divergence_every})")
     if video_every < 1:
         raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
-    _check_greedy_flag(greedy or 0, deterministic)
+    check_greedy_flag(greedy or 0, deterministic)
     if value_samples < 1:
         raise CsqlError(f"--value-samples must be >= 1 (got {value_samples})")
     if rrd is not None and rrd.suffix != ".rrd":
@@ -78,10 +79,10 @@ def rollout(
     if rrd is not None:
         check_writable(rrd, "--rrd")
     get_task(task)
-    policy, card = _load(Path(name), device, registry)
+    policy, card = load(Path(name), device, registry)
     check_recordable(policy)
     greedy = acting_greedy(greedy, card, deterministic)
-    _check_greedy(policy, greedy)
+    check_greedy(policy, greedy)
     env = make_env(task)  # one env for the check and the rollouts (a Meta-World env takes ~2 s to build)
     check_spaces(card, env)
     label = f"{card['name']}@{card['version']}" if card.get("name") and card.get("version") else name
@@ -123,6 +124,6 @@ def opening_lines(path: Path) -> list[str]:
 
 def register(app: typer.Typer) -> None:
     """Add ``rollout`` to the ``csql`` app."""
-    from composable_sql.cli.main import cli_errors
+    from composable_sql.cli.common import cli_errors
 
     app.command("rollout")(cli_errors(rollout))

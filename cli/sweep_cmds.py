@@ -176,7 +176,7 @@ def sweep_report(
     if resamples < 100:
         raise CsqlError(f"--resamples must be >= 100 (got {resamples})")
     if output is not None:
-        from composable_sql.cli.checks import check_new_file
+        from composable_sql.storage.paths import check_new_file
 
         if output.suffix.lower() != ".png":
             raise CsqlError(f"-o must name a .png file (got {output})")
@@ -198,7 +198,7 @@ def sweep_report(
 
 def register(app: typer.Typer) -> None:
     """Add ``sweep`` and ``sweep-report`` to the ``csql`` app."""
-    from composable_sql.cli.main import cli_errors
+    from composable_sql.cli.common import cli_errors
 
     app.command("sweep")(cli_errors(sweep))
     app.command("sweep-report")(cli_errors(sweep_report))

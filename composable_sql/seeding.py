@@ -1,4 +1,4 @@
-"""Seeds derived from (run seed, stream, index), so episodes are reproducible one by one."""
+"""Seeds derived from (run seed, stream, index), so episodes are reproducible one by one; seeded row samples."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import numpy as np
 import torch
 
 TRAIN_EPISODES, EVAL_EPISODES = 0, 1
+MAX_SEED = 2**32 - 1
+"""Seeds are passed to numpy, torch and the simulators; 32 bits fit all of them (and seed + offsets)."""
 
 
 def episode_seed(seed: int, stream: int, index: int) -> int:
@@ -23,3 +25,12 @@ def seeded(seed: int, device: torch.device | str = "cpu") -> Iterator[None]:
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
         torch.manual_seed(seed)
         yield
+
+
+def random_rows(arrays: dict[str, np.ndarray], n: int | None, seed: int) -> dict[str, np.ndarray]:
+    """All rows when there are at most ``n`` (or ``n`` is None), else a seeded random ``n`` of them, order kept."""
+    rows = len(next(iter(arrays.values())))
+    if n is None or rows <= n:
+        return arrays
+    idx = np.sort(np.random.default_rng(seed).choice(rows, size=int(n), replace=False))
+    return {k: np.asarray(v)[idx] for k, v in arrays.items()}

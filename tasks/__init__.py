@@ -18,6 +18,7 @@ register_task(
 )
 
 __all__ = ["TaskSpec", "get_task", "make_env", "register_task", "task_names", "MultiGoalEnv"]
+from composable_sql.tasks import combined as _combined  # noqa: F401,E402  (resolves a+b combined tasks)
 from composable_sql.tasks import locomotion as _locomotion  # noqa: F401,E402  (swimmer-finish, ant-* tasks)
 from composable_sql.tasks import maze as _maze  # noqa: F401,E402  (registers the maze-* tasks)
 from composable_sql.tasks import point as _point  # noqa: F401,E402  (registers the point-* tasks)

@@ -91,17 +91,6 @@ def get_task(name: str) -> TaskSpec:
     raise CsqlError(f"unknown task {name!r}; known tasks: {', '.join(task_names())}")
 
 
-def _combined(name: str) -> TaskSpec | None:
-    """a+b: the combined task of registered tasks (composable_sql.tasks.combined)."""
-    if "+" not in name:
-        return None
-    from composable_sql.tasks.combined import combined_spec
-
-    return combined_spec(name, get_task)
-
-
-register_resolver(_combined)
-
 COMBINED_ID = "csql/combined"
 """The gymnasium id of every combined task: ``gymnasium.make("csql/combined", tasks="a+b")`` (an id cannot hold '+':
 gymnasium's ``ENV_ID_RE`` allows letters, digits, ``_``, ``:``, ``.`` and ``-`` only)."""

@@ -27,7 +27,7 @@ import numpy as np
 
 from composable_sql.errors import CsqlError
 from composable_sql.storage.spaces import space_to_json
-from composable_sql.tasks.catalog import TaskSpec
+from composable_sql.tasks.catalog import TaskSpec, get_task, register_resolver
 
 SEPARATOR = "+"
 SEED_BOUND = 2**31 - 1
@@ -127,7 +127,7 @@ class CombinedEnv(gym.Env):
 def rebuild(names: list[str], weights: list[float], kwargs: dict, rng_state: dict | None) -> CombinedEnv:
     """The combined env of ``names`` built anew (unpickling): the constituents made by name, the random state
     restored."""
-    from composable_sql.tasks import get_task  # registers every task in a fresh process
+    import composable_sql.tasks  # noqa: F401  (in a fresh process, unpickling: registers every task first)
 
     env = CombinedEnv([get_task(p) for p in names], weights, **kwargs)
     if rng_state is not None:
@@ -197,3 +197,11 @@ def _mean_relabel(parts: list):
         return np.mean([f(obs, act, next_obs) for f in parts], 0).astype(np.float32)
 
     return relabel
+
+
+def _resolve(name: str) -> TaskSpec | None:
+    """a+b: the combined task of registered tasks."""
+    return combined_spec(name, get_task) if "+" in name else None
+
+
+register_resolver(_resolve)

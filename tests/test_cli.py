@@ -258,14 +258,14 @@ def test_eval_plot_rollout_take_a_registry_root(tmp_path):
 
 
 def test_the_cards_task_default_explains_a_maze_file_that_is_not_here():
-    from composable_sql.cli.main import _card_task
+    from composable_sql.cli.common import card_task
     from composable_sql.errors import CsqlError
 
-    assert _card_task({"task": "multigoal"}, "p") == "multigoal"
+    assert card_task({"task": "multigoal"}, "p") == "multigoal"
     with pytest.raises(CsqlError, match="names a maze file that is not at that path from here; give --task"):
-        _card_task({"task": "maze:no/such/maze.txt"}, "p")
+        card_task({"task": "maze:no/such/maze.txt"}, "p")
     with pytest.raises(CsqlError, match="its card names no task"):
-        _card_task({}, "p")
+        card_task({}, "p")
 
 
 def _tree(root: Path) -> dict:

@@ -182,7 +182,7 @@ def test_fitted_bound_iteration_reaches_the_known_fixed_point(terminated, want_c
 
 def test_the_bound_report_uses_a_seeded_random_subset_of_a_large_transition_sample():
     from composable_sql.composition.bounds import bound_report
-    from composable_sql.learners.replay import random_rows
+    from composable_sql.seeding import random_rows
 
     policy = ComposedPolicy(2, 2, [[8], [8]], [0.5, 0.5], 1.0, 0.5, sampler_hidden=(8,))
     rng = np.random.default_rng(0)

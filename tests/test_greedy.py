@@ -92,7 +92,8 @@ def test_rollout_acts_greedily_when_asked():
 def test_cli_refuses_a_negative_greedy_and_greedy_on_a_discrete_policy():
     from typer.testing import CliRunner
 
-    from composable_sql.cli.main import _check_greedy, app
+    from composable_sql.cli.common import check_greedy
+    from composable_sql.cli.main import app
     from composable_sql.errors import CsqlError
     from composable_sql.models.discrete_policies import TabularPolicy
 
@@ -104,9 +105,9 @@ def test_cli_refuses_a_negative_greedy_and_greedy_on_a_discrete_policy():
         res = CliRunner().invoke(app, [*cmd, "--greedy", "4", "--deterministic"])
         assert res.exit_code != 0 and "choose one of --greedy and --deterministic" in res.output
     try:
-        _check_greedy(TabularPolicy(2, 2, 1.0, 0.9, np.zeros((2, 2))), 4)
+        check_greedy(TabularPolicy(2, 2, 1.0, 0.9, np.zeros((2, 2))), 4)
     except CsqlError as e:
         assert "continuous" in str(e)
     else:
         raise AssertionError("greedy on a tabular policy was not refused")
-    _check_greedy(_policy(0), 4)  # a continuous policy passes
+    check_greedy(_policy(0), 4)  # a continuous policy passes

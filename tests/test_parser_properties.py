@@ -11,12 +11,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from composable_sql.cli.checks import MAX_SEED
 from composable_sql.composition.qsum import parse_weights, resolve_weights
 from composable_sql.config_fields import apply_overrides, validate_config
 from composable_sql.errors import CsqlError
 from composable_sql.learners.ddpg import DDPGConfig
 from composable_sql.learners.sql import SQLConfig
+from composable_sql.seeding import MAX_SEED
 from composable_sql.storage.registry import entry_name_for_task, is_ref, parse_ref, validate_name
 from composable_sql.sweep.grid import MAX_SWEEP_SEEDS, OWN_FLAGS, parse_grid, parse_list, parse_seeds, parse_sets
 from composable_sql.tasks.maze import MazeEnv, parse_maze

@@ -19,8 +19,7 @@ from typer.testing import CliRunner
 from composable_sql.errors import CsqlError
 from composable_sql.evaluation import rollout
 from composable_sql.models.energy_policy import EnergyPolicy
-from composable_sql.recording.recorder import PeriodicRecorder, default_recording_path, record_rollouts
-from composable_sql.recording.recorder.mujoco_scene import (
+from composable_sql.recording.mujoco_scene import (
     GEOM_BOX,
     GEOM_CAPSULE,
     GEOM_MESH,
@@ -32,6 +31,7 @@ from composable_sql.recording.recorder.mujoco_scene import (
     wxyz_to_xyzw,
     z_to_axis_xyzw,
 )
+from composable_sql.recording.recorder import PeriodicRecorder, default_recording_path, record_rollouts
 from composable_sql.storage.registry import load_any
 from composable_sql.tasks import make_env
 from tests.helpers import TINY_SQL

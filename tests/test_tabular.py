@@ -13,13 +13,14 @@ from gymnasium.wrappers import TimeLimit
 from typer.testing import CliRunner
 
 from composable_sql.cli.main import app
-from composable_sql.learners.tabular import TabularLearner, train_tabular
+from composable_sql.learners.tabular import TabularLearner
 from composable_sql.maxent.soft_vi import soft_value_iteration
 from composable_sql.models.discrete_policies import CoordQPolicy, TabularPolicy
 from composable_sql.storage.policy_folder import load_policy, save_policy
 from composable_sql.tasks.maze import MazeEnv, parse_maze
 from composable_sql.training.algos import train_on_task
 from composable_sql.training.loop import TrainConfig
+from composable_sql.training.tabular_loop import train_tabular
 
 runner = CliRunner()
 SMALL = "#####\n#S..#\n#.#.#\n#..G#\n#####"  # two 4-step routes around a pillar

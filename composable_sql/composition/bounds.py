@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from composable_sql.learners.replay import random_rows
 from composable_sql.maxent.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob
 from composable_sql.models.networks import PairMLP
+from composable_sql.seeding import random_rows
 
 PartsFn = Callable[[Tensor, Tensor], Tensor]
 """obs [B, S], actions [B, M, A] -> the constituents' Q_i, [n, B, M] (reward units)."""

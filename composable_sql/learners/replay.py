@@ -121,12 +121,3 @@ class ReplayBuffer:
         self.ptr, self.size = ptr, size
         for f in self.FIELDS:
             getattr(self, f)[: self.size] = state[f].numpy()
-
-
-def random_rows(arrays: dict[str, np.ndarray], n: int | None, seed: int) -> dict[str, np.ndarray]:
-    """All rows when there are at most ``n`` (or ``n`` is None), else a seeded random ``n`` of them, order kept."""
-    rows = len(next(iter(arrays.values())))
-    if n is None or rows <= n:
-        return arrays
-    idx = np.sort(np.random.default_rng(seed).choice(rows, size=int(n), replace=False))
-    return {k: np.asarray(v)[idx] for k, v in arrays.items()}

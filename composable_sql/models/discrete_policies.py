@@ -4,7 +4,7 @@ Two Q representations share one interface (what acts, what is saved, what compos
 ``TabularPolicy`` holds a table Q [S, A]; ``CoordQPolicy`` is an MLP on a cell's
 (row, col) coordinates (the soft DQN's network). alpha = 0 is the hard (greedy)
 policy of Q-learning, ties split evenly. Both save as a policy folder (card +
-safetensors) through ``policy_io``; the card says ``action: discrete``.
+safetensors) through ``storage.policy_folder``; the card says ``action: discrete``.
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
-
-from composable_sql.storage.policy_folder import register_policy_class
 
 
 def cells_tensor(obs, device: torch.device) -> Tensor:
@@ -156,7 +154,3 @@ class CoordQPolicy(DiscreteEnergyPolicy):
             "hidden": list(self.hidden),
             "fourier": self.fourier,
         }
-
-
-register_policy_class("TabularPolicy", lambda spec: TabularPolicy(**spec))
-register_policy_class("CoordQPolicy", lambda spec: CoordQPolicy(**spec))

@@ -35,7 +35,7 @@ import torch
 
 from composable_sql.errors import CsqlError
 from composable_sql.evaluation import act
-from composable_sql.recording.recorder.mujoco_scene import BACKDROP
+from composable_sql.recording.mujoco_scene import BACKDROP
 from composable_sql.seeding import EVAL_EPISODES, episode_seed
 
 VALUE_SAMPLES = 64
@@ -161,7 +161,7 @@ def value_series(
 
 def default_recording_path(policy_name: str, task: str, seed: int, root: Path | str = "recordings") -> Path:
     """``recordings/<name>-<task>-seed<S>.rrd`` with path separators and odd characters made safe."""
-    from composable_sql.recording.recorder.mujoco_scene import entity_name
+    from composable_sql.recording.mujoco_scene import entity_name
 
     name = entity_name(Path(str(policy_name).rstrip("/")).name.removesuffix(".pt").replace("@", "-v"), "policy")
     return Path(root) / f"{name}-{entity_name(task.replace('/', '-'), 'task')}-seed{seed}.rrd"
@@ -269,7 +269,7 @@ def record_rollouts(
     import rerun as rr
 
     from composable_sql.composition.qsum import ComposedPolicy
-    from composable_sql.recording.recorder.mujoco_scene import MujocoScene, entity_name
+    from composable_sql.recording.mujoco_scene import MujocoScene, entity_name
 
     check_recordable(policy)
     if episodes < 1:
@@ -468,7 +468,7 @@ def _log_marker(rec, entity: str, m: dict, default_rgba: tuple[float, ...] = MAR
     """
     import rerun as rr
 
-    from composable_sql.recording.recorder.mujoco_scene import z_to_axis_xyzw
+    from composable_sql.recording.mujoco_scene import z_to_axis_xyzw
 
     if not isinstance(m, dict) or "pos" not in m:
         return
@@ -493,7 +493,7 @@ def _log_marker(rec, entity: str, m: dict, default_rgba: tuple[float, ...] = MAR
 
 def _safe(name: str) -> str:
     """An entity path from a label: each '/'-separated part made safe (``task/term`` stays two levels)."""
-    from composable_sql.recording.recorder.mujoco_scene import entity_name
+    from composable_sql.recording.mujoco_scene import entity_name
 
     return "/".join(entity_name(part, "term") for part in name.split("/") if part) or "term"
 
@@ -539,7 +539,7 @@ class PeriodicRecorder:
 
     def _free_prefix(self) -> str:
         """``<name>``, or ``<name>-run<k>`` (smallest k >= 2) when ``out_dir`` has recordings of that prefix."""
-        from composable_sql.recording.recorder.mujoco_scene import entity_name
+        from composable_sql.recording.mujoco_scene import entity_name
 
         base = entity_name(self.name, "run")
         prefix, k = base, 1

@@ -19,7 +19,6 @@ deterministic), so an altered file is caught too.
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import re
@@ -33,12 +32,12 @@ from safetensors.torch import save as safetensors_bytes
 
 from composable_sql.errors import CsqlError
 from composable_sql.storage.policy_folder import (
-    POLICY_CLASSES,
     SCHEMA_VERSION,
     STATES_FILE,
     TRANSITIONS_FILE,
     WEIGHTS_FILE,
     check_replay_arrays,
+    policy_builder,
     verify_policy,
 )
 
@@ -149,28 +148,9 @@ def _check_hash(file: Path, payload: str, tensors: dict, digest: str | None) -> 
         raise CsqlError(f"{file}: {payload} is corrupt (its sha256 does not match the card)")
 
 
-def ensure_policy_class(card: dict) -> None:
-    """Make sure the card's policy class is registered with ``policy_io``.
-
-    Imports the discrete policies, and the card's ``policy_module`` (recorded by the
-    registry on save) when it is a ``composable_sql`` module, whose import registers
-    its class. Other modules are never imported from a card.
-    """
-    import composable_sql.models.discrete_policies  # noqa: F401  (registers TabularPolicy, CoordQPolicy)
-
-    module = card.get("policy_module")
-    if card.get("policy_class") not in POLICY_CLASSES and isinstance(module, str):
-        if module.startswith("composable_sql.") and all(p.isidentifier() for p in module.split(".")):
-            try:
-                importlib.import_module(module)
-            except ImportError:
-                pass  # the unknown-class error below says what is missing
-
-
 def build_policy(card: dict, weights: dict[str, torch.Tensor], where: str | Path) -> torch.nn.Module:
     """Rebuild the policy class named on the card and load ``weights`` strictly."""
-    ensure_policy_class(card)
-    builder = POLICY_CLASSES.get(card.get("policy_class", ""))
+    builder = policy_builder(str(card.get("policy_class", "")))
     if builder is None:
         raise CsqlError(f"{where}: unknown policy class {card.get('policy_class')!r}")
     try:

@@ -29,6 +29,7 @@ from safetensors.torch import load_file, save_file
 from composable_sql import __version__
 from composable_sql.config_fields import check_removed_fields
 from composable_sql.errors import CsqlError, one_line
+from composable_sql.models.discrete_policies import CoordQPolicy, TabularPolicy
 from composable_sql.models.energy_policy import EnergyPolicy
 
 SCHEMA_VERSION = 1
@@ -42,13 +43,14 @@ TRANSITION_KEYS = ("obs", "act", "next_obs", "terminated")
 # class name on the card -> builder(spec dict) -> module with .spec() and state_dict()
 POLICY_CLASSES: dict[str, Callable[[dict], torch.nn.Module]] = {
     "EnergyPolicy": lambda spec: EnergyPolicy(**spec),
+    "TabularPolicy": lambda spec: TabularPolicy(**spec),
+    "CoordQPolicy": lambda spec: CoordQPolicy(**spec),
 }
 
 
-# class name -> module that registers it on import (so loading needs no prior import)
+# class name -> the module (a layer above this one) that registers it on import, so that loading needs no prior
+# import; by class name, not the card's ``policy_module``, so entries saved under older module paths still load
 POLICY_MODULES: dict[str, str] = {
-    "TabularPolicy": "composable_sql.models.discrete_policies",
-    "CoordQPolicy": "composable_sql.models.discrete_policies",
     "ComposedPolicy": "composable_sql.composition.qsum",
     "ComposedTabularPolicy": "composable_sql.composition.qsum",
 }
@@ -59,9 +61,10 @@ def register_policy_class(name: str, builder: Callable[[dict], torch.nn.Module])
     POLICY_CLASSES[name] = builder
 
 
-def _policy_builder(name: str) -> Callable[[dict], torch.nn.Module] | None:
+def policy_builder(name: str) -> Callable[[dict], torch.nn.Module] | None:
+    """The builder of the policy class ``name`` (importing its module if it is a composed one); None: unknown."""
     if name not in POLICY_CLASSES and name in POLICY_MODULES:
-        import importlib
+        import importlib  # the composed classes live a layer above: imported by name, when a card names one
 
         importlib.import_module(POLICY_MODULES[name])
     return POLICY_CLASSES.get(name)
@@ -295,7 +298,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module,
     """Rebuild the policy from its card and weights, after verifying hashes."""
     path = Path(path)
     card = verify_policy(path)
-    builder = _policy_builder(str(card.get("policy_class", "")))
+    builder = policy_builder(str(card.get("policy_class", "")))
     if builder is None:
         raise CsqlError(f"{path}: unknown policy class {card.get('policy_class')!r}")
     try:

@@ -35,7 +35,7 @@ from filelock import FileLock, Timeout
 from safetensors import SafetensorError
 
 from composable_sql.errors import CsqlError, one_line
-from composable_sql.learners.replay import random_rows
+from composable_sql.seeding import random_rows
 from composable_sql.storage.atomic import fsync_folder, is_leftover, temp_suffix
 from composable_sql.storage.policy_folder import CARD_FILE, load_policy, read_card, save_policy
 
@@ -391,7 +391,6 @@ class Registry:
     def load(self, ref: str, device: str = "cpu") -> tuple[torch.nn.Module, dict]:
         """The policy and card of ``ref``, after checking the schema and every payload hash."""
         path = self.resolve(ref)
-        _ensure_policy_classes(path)
         return load_policy(path, device)
 
     def show(self, ref: str) -> dict:
@@ -443,7 +442,6 @@ class Registry:
         out = []
         for e in targets:
             try:
-                _ensure_policy_classes(e.path)
                 _, card = load_policy(e.path)
                 if card.get("name", e.name) != e.name or card.get("version", e.version) not in (e.version, None):
                     raise CsqlError(
@@ -497,7 +495,6 @@ def load_any(
             if versions:  # a stray folder of the entry's name here would otherwise hide the entry
                 raise CsqlError(f"{p} is a folder here but not a policy folder (no {CARD_FILE}); for the registry "
                                 f"entry write {parse_ref(text)[0]}@{versions[-1]} (its latest version)")
-        _ensure_policy_classes(p)
         return load_policy(p, device)
     if p.is_file():
         if p.suffix != ".pt":
@@ -558,10 +555,3 @@ def _set_card_version(folder: Path, version: int) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, card_path)
-
-
-def _ensure_policy_classes(folder: Path) -> None:
-    """Register the policy class a folder's card names (see ``policy_pt.ensure_policy_class``)."""
-    from composable_sql.storage.policy_file import ensure_policy_class
-
-    ensure_policy_class(read_card(folder))

@@ -93,7 +93,7 @@ def parse_list(text: str, flag: str) -> list[str]:
 def parse_seeds(text: str) -> list[int]:
     """``0-9`` (inclusive), ``0,3,5`` or both (``0-4,10``); a range that ends before it starts is refused, and so are
     more than ``MAX_SWEEP_SEEDS`` seeds (counted before a range is expanded)."""
-    from composable_sql.cli.checks import MAX_SEED
+    from composable_sql.seeding import MAX_SEED
 
     spans: list[tuple[int, int]] = []
     for item in parse_list(str(text), "--seeds"):

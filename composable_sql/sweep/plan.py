@@ -197,7 +197,7 @@ def _registry_path(opts: SweepOptions) -> Path:
 
 
 def _check_places(opts: SweepOptions) -> tuple[str, str]:
-    from composable_sql.cli.checks import check_registry_root, check_writable
+    from composable_sql.storage.paths import check_registry_root, check_writable
 
     if not opts.out or not opts.out.strip():
         raise CsqlError("--out DIR is required (the sweep's folder, or a URI Ray's storage accepts)")
@@ -215,7 +215,7 @@ def _check_places(opts: SweepOptions) -> tuple[str, str]:
 
 
 def _check_resources(opts: SweepOptions) -> None:
-    from composable_sql.cli.checks import max_threads
+    from composable_sql.runtime import max_threads
 
     if not 1 <= opts.threads_per_trial <= max_threads():
         raise CsqlError(f"--threads-per-trial must be between 1 and {max_threads()} (got {opts.threads_per_trial})")

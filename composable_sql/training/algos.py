@@ -19,8 +19,9 @@ from composable_sql.errors import CsqlError
 from composable_sql.learners.ddpg import DDPGConfig, DDPGLearner
 from composable_sql.learners.soft_dqn import SoftDQNConfig, SoftDQNLearner
 from composable_sql.learners.sql import SoftQLearner, SQLConfig
-from composable_sql.learners.tabular import QLearningConfig, SoftQConfig, TabularLearner, train_tabular
+from composable_sql.learners.tabular import QLearningConfig, SoftQConfig, TabularLearner
 from composable_sql.training.loop import TrainConfig, TrainResult, loop_meta, train
+from composable_sql.training.tabular_loop import train_tabular
 
 
 @dataclass

@@ -24,26 +24,16 @@ from gymnasium import spaces
 from composable_sql.errors import CsqlError
 from composable_sql.tasks.catalog import TaskSpec, register_task
 from composable_sql.tasks.exploration_data import ARM_EXPLORE
+from composable_sql.tasks.robosuite.scene import (  # the scene's geometry, shared by every task of the family
+    COLUMN_HEIGHT,
+    COLUMN_RADIUS,
+    COLUMN_XY,
+    EEF_RADIUS,
+    HORIZON,
+    TABLE_TOP,
+    make_scene,
+)
 
-# -- scene geometry (world frame, metres) ----------------------------------------------------
-TABLE_TOP = (0.0, 0.0, 0.8)
-"""Table-top centre (robosuite's table_offset)."""
-TABLE_FULL_SIZE = (0.8, 0.8, 0.05)
-CONTROL_FREQ = 20
-HORIZON = 100
-JOINT_NOISE = 0.05
-"""Std (rad) of the Gaussian noise added to each initial joint angle at reset (eef std ~2-3.5 cm per axis)."""
-COLUMN_XY = (-0.16, 0.20)
-"""(x, y) of the column axis: on the straight line from the start pose (y = 0) to the left region."""
-COLUMN_RADIUS = 0.04
-COLUMN_HEIGHT = 0.40
-"""The column axis runs from the table surface up to 0.40 m above it (z = 0.8 ... 1.2)."""
-EEF_RADIUS = 0.05
-"""Radius of the end-effector sphere used for the geometric collision (the Panda flange/link 7)."""
-CUBE_HALF = 0.022
-CUBE_XY = (0.05, -0.05)
-CUBE_JITTER = 0.02
-"""The cube starts at CUBE_XY + U(-CUBE_JITTER, CUBE_JITTER) per axis, on the table."""
 WORKSPACE = (np.array([-0.40, -0.50, 0.82]), np.array([0.25, 0.50, 1.40]))
 """(low, high) corners of the workspace box (explore's bound; the drawn extent of the target slabs)."""
 
@@ -196,8 +186,6 @@ class ManipulationEnv(gym.Env):
         self.task, self.horizon = task, int(horizon)
         self.kind, self.axis, self.target = FAMILY[task]
         if scene is None:  # suite.make costs ~1 s; pass ``scene=other.scene`` to reuse one (not concurrently)
-            from composable_sql.tasks.robosuite.scene import make_scene
-
             scene = make_scene(horizon=self.horizon)
         self.scene = scene
         self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
