@@ -73,7 +73,7 @@ def analyse_run(run: dict, registry: str) -> dict:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Per policy label, over seeds: ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval) of R, the mean
+    """Per policy label, over seeds: ``sweep.stats.describe`` (n, mean, IQM, 95% bootstrap interval) of R, the mean
     final distance and the mean return, and the per-seed values."""
     from composable_sql.sweep.stats import describe
 

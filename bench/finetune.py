@@ -15,7 +15,7 @@ A sweep definition plus a report (``bench/sweep_bench.py``). Per family (robosui
      summarized over seeds with ``composable_sql.sweep.stats.describe``.
 Goal: the MaxEnt init reaches 80% success in at most half the env steps of scratch on every task.
 Family ``compose``: composition as initialization: reach-left and avoid-obstacle trained with their defaults
-(pretraining sweep), composed by the library (``composition_entry.compose_entry``: mean weights, sampler fitted 500
+(pretraining sweep), composed by the library (``composition.entry.compose_entry``: mean weights, sampler fitted 500
 steps, no correction, zero env steps), the composed entry fine-tuned on ``reach-left+avoid-obstacle`` against
 scratch, same budget. Every replay starts empty (``--no-prefill``: the fine-tuning trials have no pre-fill, so
 scratch has none either).
@@ -184,7 +184,7 @@ def curve_stats(curve: list[dict]) -> dict:
 
 def measures(runs: list[dict], names: dict[str, str], resamples: int) -> dict:
     """Per task and init: the per-seed measures and their mean, IQM and 95% bootstrap CI over seeds
-    (``sweep_stats.describe``); whether the MaxEnt (or composed) init met the goal against scratch."""
+    (``sweep.stats.describe``); whether the MaxEnt (or composed) init met the goal against scratch."""
     from composable_sql.sweep.stats import describe
 
     out: dict = {}

@@ -45,7 +45,7 @@ def analyse_run(run: dict) -> dict:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Per algo, over seeds: ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval) of the final goals
+    """Per algo, over seeds: ``sweep.stats.describe`` (n, mean, IQM, 95% bootstrap interval) of the final goals
     reached and success rate, and of the first step with all four goals over the seeds that reached them (``n``
     says how many; None if none did); the per-seed values (None: never)."""
     from composable_sql.sweep.stats import describe
@@ -100,7 +100,8 @@ def plot(runs: list[dict], path: Path) -> None:
 
 
 def paper_figures(results: dict, name: str) -> list[Path]:
-    """The paper-style figure (``plotting.plot_multigoal``) of each algo's first seed, from its registry entry."""
+    """The paper-style figure (``figures.multigoal.plot_multigoal``) of each algo's first seed, from its registry
+    entry."""
     from composable_sql.figures.multigoal import plot_multigoal
     from composable_sql.storage.registry import Registry
     from composable_sql.tasks import make_env

@@ -80,7 +80,7 @@ def analyse_run(run: dict, registry: str, finish_x: float) -> dict:
 
 def summarize(rows: list[dict]) -> dict:
     """Per algo, over seeds (one value per run): forward, crossing, both (0/1) and the mean final displacement,
-    each as ``sweep_stats.describe`` (n, mean, IQM, 95% bootstrap interval over seeds)."""
+    each as ``sweep.stats.describe`` (n, mean, IQM, 95% bootstrap interval over seeds)."""
     from composable_sql.sweep.stats import describe
 
     out = {}

@@ -9,7 +9,7 @@ the number). Measured in the same process, interleaved, on the same machine:
   ``model.train(gradient_steps=1, batch_size=128)`` in a loop (SB3 SAC, 2x128 actor
   and twin critics, automatic entropy) -- the per-step work of each algorithm;
 - ``loop_steps_per_s``: the full training loop with one gradient step per env step
-  (csql's ``training.train`` vs SB3's ``model.learn``) on the stand-in env.
+  (csql's ``training.loop.train`` vs SB3's ``model.learn``) on the stand-in env.
 
     python bench/throughput.py --updates 1500 --threads 2
 """

@@ -334,7 +334,7 @@ class MazeEnv(gym.Env):
 
     # -- exact model --------------------------------------------------------------
     def mdp(self, alpha: float = 0.0, layout: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The maze as arrays for ``soft_vi.soft_value_iteration``: P [S, A, S'], R [S, A], float64.
+        """The maze as arrays for ``maxent.soft_vi.soft_value_iteration``: P [S, A, S'], R [S, A], float64.
 
         S = H * W cells, A = moves. P includes the slip:
           P[s, a] = (1 - slip) T(s, a) + slip * mean_b T(s, b),

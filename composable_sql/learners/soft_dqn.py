@@ -8,7 +8,7 @@ One update on a replay minibatch (docs/design.md, sums instead of integrals):
 
 with Q_target a hard copy every ``target_update_interval`` updates (or Polyak with
 ``target_tau`` < 1). Acting samples pi = softmax(Q(s, .) / alpha). Runs in the generic
-replay loop ``training.train`` (so checkpoints and resume work as for SQL).
+replay loop ``training.loop.train`` (so checkpoints and resume work as for SQL).
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ class SQLConfig:
     """0: off. > 0: reward centering (Naik et al. 2024): the TD target's rewards are r - r_bar, r_bar a running mean
     of the replayed per-step rewards, r_bar <- r_bar + beta (batch mean - r_bar) with beta = this value (first batch:
     r_bar = its mean). Q then learns Q - r_bar / (1 - gamma); the optimal policy is unchanged on tasks without terminal
-    states (``soft_value.centered_return``)."""
+    states (``maxent.soft_value.centered_return``)."""
 
 
 def n_step_at(n: int, decay_steps: int, t: int) -> int:
@@ -101,7 +101,7 @@ class SoftQLearner:
         self.gen = torch.Generator(device=self.device).manual_seed(seed + 1)  # update noise
         self.act_gen = torch.Generator(device=self.device).manual_seed(seed + 2)  # acting noise
         # alpha(t): fixed when training from scratch; fine-tuning replaces this with its log-linear anneal
-        # (temperature.LogLinearAlpha, ``finetune.FinetuneLearner``)
+        # (temperature.LogLinearAlpha, ``training.finetune.FinetuneLearner``)
         self.alpha_schedule: FixedAlpha | LogLinearAlpha = FixedAlpha(cfg.alpha)
         self.updates = 0
         self.reward_mean: float | None = None  # r_bar of reward centering (None until the first batch, or off)
@@ -146,7 +146,7 @@ class SoftQLearner:
 
     def _target_value(self, obs: Tensor) -> Tensor:
         """V'(s) [B] = alpha log mean_j [exp(Q'(s, a_j) / alpha) / q(a_j)], a_j ~ q = U[-1, 1]^A (q = 2^-A),
-        j < M = ``value_particles`` (``soft_value.soft_value_importance``)."""
+        j < M = ``value_particles`` (``maxent.soft_value.soft_value_importance``)."""
         acts = sample_uniform_actions(obs.shape[0], self.cfg.value_particles, self.policy.act_dim, self.gen,
                                       obs.device)
         return soft_value_importance(self.q_target(obs, acts), self.alpha, uniform_log_prob(self.policy.act_dim))

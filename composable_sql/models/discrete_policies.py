@@ -88,7 +88,7 @@ class TabularPolicy(DiscreteEnergyPolicy):
     """Q as a table, a float64 buffer ``q`` [S, A] (reward units)."""
 
     may_hold_neg_inf = ("q",)
-    """-inf in the table: an action never worth taking (``policy_io.check_weights`` allows it)."""
+    """-inf in the table: an action never worth taking (``storage.policy_folder.check_weights`` allows it)."""
 
     def __init__(self, n_states: int, n_actions: int, alpha: float, gamma: float, q: np.ndarray | None = None):
         super().__init__(n_states, n_actions, alpha, gamma)

@@ -1,7 +1,7 @@
 """EnergyPolicy: what acts and what is published (Q-function + amortized sampler).
 
 pi(a|s) = exp((Q(s, a) - V(s)) / alpha) is represented by Q; the sampler draws from it.
-The learner (``sql.SoftQLearner``, ``ddpg.DDPGLearner``) owns optimizers and replay.
+The learner (``learners.sql.SoftQLearner``, ``learners.ddpg.DDPGLearner``) owns optimizers and replay.
 """
 
 from __future__ import annotations
