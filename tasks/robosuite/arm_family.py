@@ -24,14 +24,13 @@ from gymnasium import spaces
 from composable_sql.errors import CsqlError
 from composable_sql.tasks.catalog import TaskSpec, register_task
 from composable_sql.tasks.exploration_data import ARM_EXPLORE
-from composable_sql.tasks.robosuite.scene import (  # the scene's geometry, shared by every task of the family
+from composable_sql.tasks.robosuite.geometry import (  # the scene's geometry, shared by every task of the family
     COLUMN_HEIGHT,
     COLUMN_RADIUS,
     COLUMN_XY,
     EEF_RADIUS,
     HORIZON,
     TABLE_TOP,
-    make_scene,
 )
 
 WORKSPACE = (np.array([-0.40, -0.50, 0.82]), np.array([0.25, 0.50, 1.40]))
@@ -186,6 +185,8 @@ class ManipulationEnv(gym.Env):
         self.task, self.horizon = task, int(horizon)
         self.kind, self.axis, self.target = FAMILY[task]
         if scene is None:  # suite.make costs ~1 s; pass ``scene=other.scene`` to reuse one (not concurrently)
+            from composable_sql.tasks.robosuite.scene import make_scene  # deferred: imports robosuite (1-2 s)
+
             scene = make_scene(horizon=self.horizon)
         self.scene = scene
         self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)

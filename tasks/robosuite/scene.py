@@ -8,7 +8,7 @@ overlapping the column capsule (see ``tasks/robosuite/arm_family.py: column_clea
 
 This module imports robosuite (1-2 s) at import time; ``composable_sql.tasks`` imports it
 lazily, only when a family env is made. The geometry constants live in
-``tasks/robosuite/arm_family.py`` (cheap to import). Positions are MuJoCo world coordinates in
+``tasks/robosuite/geometry.py`` (cheap to import). Positions are MuJoCo world coordinates in
 metres: x forward (away from the robot base), y to the robot's left, z up; the table top is
 at z = 0.8.
 """
@@ -23,25 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
-# -- scene geometry (world frame, metres) ----------------------------------------------------
-TABLE_TOP = (0.0, 0.0, 0.8)
-"""Table-top centre (robosuite's table_offset)."""
-TABLE_FULL_SIZE = (0.8, 0.8, 0.05)
-CONTROL_FREQ = 20
-HORIZON = 100
-JOINT_NOISE = 0.05
-"""Std (rad) of the Gaussian noise added to each initial joint angle at reset (eef std ~2-3.5 cm per axis)."""
-COLUMN_XY = (-0.16, 0.20)
-"""(x, y) of the column axis: on the straight line from the start pose (y = 0) to the left region."""
-COLUMN_RADIUS = 0.04
-COLUMN_HEIGHT = 0.40
-"""The column axis runs from the table surface up to 0.40 m above it (z = 0.8 ... 1.2)."""
-EEF_RADIUS = 0.05
-"""Radius of the end-effector sphere used for the geometric collision (the Panda flange/link 7)."""
-CUBE_HALF = 0.022
-CUBE_XY = (0.05, -0.05)
-CUBE_JITTER = 0.02
-"""The cube starts at CUBE_XY + U(-CUBE_JITTER, CUBE_JITTER) per axis, on the table."""
+from composable_sql.tasks.robosuite.geometry import (
+    COLUMN_HEIGHT,
+    COLUMN_RADIUS,
+    COLUMN_XY,
+    CONTROL_FREQ,
+    CUBE_HALF,
+    CUBE_JITTER,
+    CUBE_XY,
+    JOINT_NOISE,
+    TABLE_FULL_SIZE,
+    TABLE_TOP,
+)
 
 
 def import_robosuite():
