@@ -11,7 +11,7 @@ Continuous part, per seed (``tasks/point.py``, shared 2-D point dynamics, alpha 
      ``point-reach-left+point-reach-up+point-avoid-disc`` with the same budget;
   4. evaluate every policy on its combined task (50 episodes, sampled actions): final distance
      to (-5, 5) and, with the disc, the fraction of episodes entering it;
-  5. bounds of L+U (``bounds_continuous.bound_report``, reward units) next to the measured gap:
+  5. bounds of L+U (``composition.bounds.bound_report``, reward units) next to the measured gap:
      Q_Sigma - Q_scratch at start states with a ~ pi_Sigma (Q_scratch standing in for Q*_C), and the
      discounted-return difference J_scratch - J_composed.
 Goal: composed final distance within 20% of scratch, with <= 10% of scratch's gradient steps.
@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.common import command, machine  # noqa: E402
 from composable_sql.composition.bounds import bound_report  # noqa: E402
 from composable_sql.composition.qsum import compose, fit_composed_sampler  # noqa: E402
+from composable_sql.evaluation import rollout  # noqa: E402
 from composable_sql.maxent.divergence import tabular_bounds  # noqa: E402
 from composable_sql.maxent.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob  # noqa: E402
 from composable_sql.tasks import make_env  # noqa: E402
@@ -57,26 +58,29 @@ TARGET = np.array([TARGET_X, TARGET_Y])
 
 
 def evaluate(policy, task: str, episodes: int, seed: int, gamma: float) -> dict:
-    """Final distance to (-5, 5), disc entries, return and discounted return on ``task`` (sampled actions)."""
-    env = make_env(task)
-    gen = torch.Generator().manual_seed(10_000 + seed)
-    paths, rets, disc_rets = [], [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=30_000 + 1000 * seed + i)
-        path, ret, disc_ret, disc = [obs], 0.0, 0.0, 1.0
-        while True:
-            obs, rew, term, trunc, _ = env.step(policy.act(obs, gen))
-            path.append(obs)
-            ret, disc_ret, disc = ret + rew, disc_ret + disc * rew, disc * gamma
-            if term or trunc:
-                break
-        paths.append(np.asarray(path))
-        rets.append(ret)
-        disc_rets.append(disc_ret)
+    """Final distance to (-5, 5), disc entries, return and discounted return on ``task`` (sampled actions).
+
+    ``evaluation.rollout`` with this benchmark's own seeds: action noise from ``10_000 + seed``, episode i reset
+    with ``30_000 + 1000 * seed + i``; the discounted return is summed step by step in its ``on_step`` hook.
+    """
+    disc_rets: list[float] = []
+    disc = 1.0
+
+    def discount(episode: int, obs, action, reward: float, info: dict) -> None:
+        nonlocal disc
+        if episode == len(disc_rets):  # the episode's first step
+            disc_rets.append(0.0)
+            disc = 1.0
+        disc_rets[episode] += disc * reward
+        disc *= gamma
+
+    r = rollout(policy, make_env(task), episodes, 10_000 + seed, keep_paths=True,
+                reset_seed=lambda i: 30_000 + 1000 * seed + i, on_step=discount)
+    paths = r.paths
     final = np.array([p[-1] for p in paths])
     entered = [bool((np.linalg.norm(p[1:] - DISC_CENTER, axis=1) < DISC_RADIUS).any()) for p in paths]
     return {"final_distance": float(np.linalg.norm(final - TARGET, axis=1).mean()),
-            "disc_entered": float(np.mean(entered)), "mean_return": float(np.mean(rets)),
+            "disc_entered": float(np.mean(entered)), "mean_return": float(np.mean(r.returns)),
             "discounted_return": float(np.mean(disc_rets)), "paths": paths}
 
 

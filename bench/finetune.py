@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import RESULTS, command  # noqa: E402
-from bench.sweep_bench import add_sweep_args, run_bench_sweep, work_dir, write_bench  # noqa: E402
+from bench.sweep_bench import add_sweep_args, bench_error, run_bench_sweep, work_dir, write_bench  # noqa: E402
 from composable_sql.sweep.plan import SCRATCH, SweepOptions  # noqa: E402
 
 FAMILIES = {
@@ -164,7 +164,7 @@ def precheck(family: str, args: argparse.Namespace, registry: str) -> None:
     try:
         build_plan(opts)
     except CsqlError as e:
-        sys.exit(f"error: {e}")
+        sys.exit(bench_error(e))
 
 
 def finetune(family: str, args: argparse.Namespace, registry: str, inits: dict[str, str]) -> dict | None:

@@ -19,6 +19,16 @@ from bench.common import command, write_json
 from composable_sql.errors import CsqlError
 from composable_sql.sweep.plan import SweepOptions, build_plan
 
+BENCH_FLAGS = ("--set", "--cpus", "--address", "--threads-per-trial")
+"""The sweep options the bench scripts take as flags: a library refusal naming one of them shows the flag."""
+
+
+def bench_error(e: CsqlError) -> str:
+    """A library refusal as the bench scripts print it (``error: --set hidden: ...``)."""
+    from composable_sql.cli.common import cli_message
+
+    return f"error: {cli_message(e, BENCH_FLAGS)}"
+
 
 def add_sweep_args(ap: argparse.ArgumentParser, name: str, cpus: int | None = None) -> None:
     """The flags every sweep benchmark shares: ``--name``, ``--work``, ``--cpus``, ``--address``, ``--dry-run``."""
@@ -47,7 +57,7 @@ def run_bench_sweep(opts: SweepOptions, args: argparse.Namespace, part: str | No
     try:
         plan = build_plan(opts)
     except CsqlError as e:
-        raise SystemExit(f"error: {e}") from None
+        raise SystemExit(bench_error(e)) from None
     for note in plan.notes:
         print(note)
     if args.dry_run:
@@ -58,7 +68,7 @@ def run_bench_sweep(opts: SweepOptions, args: argparse.Namespace, part: str | No
     try:
         results = run_sweep(plan, command())
     except CsqlError as e:  # e.g. a local Ray that does not start, a cluster address nothing answers at
-        raise SystemExit(f"error: {e}") from None
+        raise SystemExit(bench_error(e)) from None
     if results["errors"]:
         first = results["errors"][0]
         raise SystemExit(f"error: {len(results['errors'])} trial(s) failed (first: {first['key']}: {first['error']}); "

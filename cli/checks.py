@@ -1,16 +1,13 @@
-"""The CLI's own flag checks (--seed, --threads); path checks are the library's (``storage.paths``)."""
+"""The CLI's own flag checks (--threads; --seed's is the library's ``seeding.check_seed``); path checks are the
+library's (``storage.paths``)."""
 
 from __future__ import annotations
 
 from composable_sql.errors import CsqlError
 from composable_sql.runtime import max_threads
-from composable_sql.seeding import MAX_SEED
+from composable_sql.seeding import check_seed
 
-
-def check_seed(seed: int, flag: str = "--seed") -> int:
-    if not 0 <= seed <= MAX_SEED:
-        raise CsqlError(f"{flag} must be between 0 and {MAX_SEED} (got {seed})")
-    return seed
+__all__ = ["check_seed", "check_threads"]  # check_seed: the library's (field ``seed``; cli_errors names --seed)
 
 
 def check_threads(n: int) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import functools
 import os
+import re
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import typer
@@ -21,6 +23,49 @@ MAX_GREEDY = 4096
 """Best-of-N candidates per step: more is memory (N x batch rows through the Q-network), not a better choice."""
 
 
+FLAG_NAMES = {"overrides": "--set", "entry_name": "--name", "init_ref": "--init", "output": "-o", "file": "-o"}
+"""The library's argument names whose flag is not ``--`` + the name with ``-`` for ``_`` (``threads_per_trial``:
+``--threads-per-trial``)."""
+_FIELD_REF = re.compile(r"`([a-z][a-z0-9_]*)`")
+
+
+@functools.cache
+def command_flags(fn) -> frozenset[str]:
+    """The flags of a command function's options, as its ``typer.Option`` declarations (or typer's default,
+    ``--`` + the parameter's name with ``-`` for ``_``) spell them."""
+    import inspect
+    import typing
+
+    from typer.models import ArgumentInfo, OptionInfo
+
+    hints = typing.get_type_hints(fn, include_extras=True)
+    flags: set[str] = set()
+    for name, param in inspect.signature(fn).parameters.items():
+        infos = [*getattr(hints.get(name), "__metadata__", ()), param.default]
+        if any(isinstance(i, ArgumentInfo) for i in infos):
+            continue
+        # in Annotated[..., typer.Option("--set")] the first declaration is held as the OptionInfo's default
+        decls = [d for i in infos if isinstance(i, OptionInfo)
+                 for d in (i.default, *(i.param_decls or ())) if isinstance(d, str) and d.startswith("-")]
+        flags |= set(decls) or {"--" + name.replace("_", "-")}
+    return frozenset(flags)
+
+
+def flag_for(field: str, flags: frozenset[str] | set[str]) -> str | None:
+    """The flag (of ``flags``, a command's) for a library argument or field (``steps``: ``--steps``), else None."""
+    flag = FLAG_NAMES.get(field, "--" + field.replace("_", "-"))
+    return flag if flag in flags else None
+
+
+def cli_message(err: CsqlError, command: Callable | Iterable[str] = ()) -> str:
+    """A CsqlError in the terms of ``command`` (a command function, or the flags a script takes): its ``field`` and
+    the fields its message quotes (`` `name` ``) as the command's flags where it has them (``--steps must be ...``),
+    else as the library names them."""
+    flags = command_flags(command) if callable(command) else frozenset(command)
+    text = _FIELD_REF.sub(lambda m: flag_for(m[1], flags) or m[0], err.message)
+    return CsqlError(text, field=err.field).worded(flag_for(err.field, flags) if err.field else None)
+
+
 def cli_errors(fn):
     """Turn CsqlError (and any unexpected error) into `error: ...` and exit code 1."""
 
@@ -31,7 +76,7 @@ def cli_errors(fn):
         except (typer.Exit, typer.Abort, KeyboardInterrupt):
             raise
         except CsqlError as e:
-            err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)
+            err_console.print(f"[red]error:[/red] {escape(cli_message(e, fn))}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except Exception as e:  # noqa: BLE001 - the last line of defence: one line, not a trace
             if os.environ.get("CSQL_DEBUG"):
@@ -58,7 +103,7 @@ def task_name(task: str | None, maze: Path | None, default: str | None = "multig
     return task_with_maze(task or default, maze) if maze is not None else (task or default)
 
 
-def threads(n: int) -> None:
+def set_threads(n: int) -> None:
     """--threads N (0: torch's default): checked and applied."""
     from composable_sql.cli.checks import check_threads
 
@@ -108,7 +153,7 @@ def check_checkpoint(checkpoint: Path | None, every: int | None, resume: Path | 
 
 
 def recorder(every: int, task: str, spec, name: str, tcfg):
-    """--record-every K: a ``recording.PeriodicRecorder`` writing to recordings/ (None for K = 0)."""
+    """--record-every K: a ``recording.recorder.PeriodicRecorder`` writing to recordings/ (None for K = 0)."""
     if every < 0:
         raise CsqlError(f"--record-every must be >= 0 env steps (got {every})")
     if every == 0:

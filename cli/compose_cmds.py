@@ -46,14 +46,14 @@ def compose(
 ):
     """Compose entries by adding their soft Q-functions; store a `composed` entry with a bound report."""
     from composable_sql.cli.checks import check_seed
-    from composable_sql.cli.common import threads
+    from composable_sql.cli.common import set_threads
     from composable_sql.composition.entry import compose_entry, load_parent
     from composable_sql.composition.qsum import parse_weights
     from composable_sql.storage.paths import check_registry_root
     from composable_sql.storage.registry import entry_name_for_task
     from composable_sql.training.algos import resolve_device
 
-    threads(threads)
+    set_threads(threads)
     check_seed(seed)
     if len(parents) < 2:
         raise CsqlError(f"compose needs at least two entries (got {len(parents)})")
@@ -61,8 +61,6 @@ def compose(
         raise CsqlError("--weights is empty; give one weight per entry, e.g. 1,1 (or leave it out for the mean)")
     if name is not None and not name.strip():
         raise CsqlError("--name must not be empty")
-    if fit_steps < 0:
-        raise CsqlError(f"--fit-steps must be >= 0 (got {fit_steps})")
     if batch <= 0 or eval_episodes < 0 or bound_iterations <= 0 or correction_iterations <= 0:
         raise CsqlError("--batch, --bound-iterations and --correction-iterations must be positive, "
                         "--eval-episodes >= 0")

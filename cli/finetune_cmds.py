@@ -60,31 +60,29 @@ def finetune(
         help="Write a Rerun recording of one evaluation episode every K env steps (0: off).")] = 0,
 ):
     """Fine-tune a pretrained policy (soft, DDPG or composed) on a task, annealing alpha; save a `finetuned` entry."""
-    from composable_sql.cli.checks import check_seed
-    from composable_sql.cli.common import check_checkpoint, print_metrics, recorder, threads
+    from composable_sql.cli.common import check_checkpoint, print_metrics, recorder, set_threads
+    from composable_sql.config_fields import validate_values
+    from composable_sql.seeding import check_seed
     from composable_sql.storage.paths import check_registry_root
     from composable_sql.storage.registry import validate_name
     from composable_sql.training.finetune import default_entry_name, finetuned_card, plan_finetune, run_finetune
     from composable_sql.training.progress import training_progress
 
-    threads(threads)
-    for name, val, low in (("eval-every", eval_every, 0), ("eval-episodes", eval_episodes, 1),
-                           ("checkpoint-every", checkpoint_every, 0)):
-        if val is not None and val < low:
-            raise CsqlError(f"--{name} must be >= {low} (got {val})")
+    set_threads(threads)
+    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes),
+                              ("checkpoint_every", checkpoint_every)) if v is not None}
+    validate_values(loop)  # the numbers before the paths (plan_finetune checks them and the seed again, below)
+    check_seed(seed)
     if resume is not None:
         from composable_sql.training.loop import check_checkpoint_file
 
         check_checkpoint_file(resume)  # garbage is one line now, before any warning or note
     check_checkpoint(checkpoint, checkpoint_every, resume, overwrite)
-    check_seed(seed)
     if entry_name is not None and not entry_name.strip():
         raise CsqlError("--name must not be empty")
     reg = check_registry_root(registry, write=True)
     name = validate_name(entry_name) if entry_name else default_entry_name(task)
     reg.check_can_save(name)
-    loop = {k: v for k, v in (("eval_every", eval_every), ("eval_episodes", eval_episodes),
-                              ("checkpoint_every", checkpoint_every)) if v is not None}
     plan = plan_finetune(init, task, steps, seed, alpha_start, alpha_final, anneal_steps, noise_samples,
                          noise_samples_final, set_, loop, device, reg)
     tcfg, sch = plan.tcfg, plan.schedule
@@ -105,8 +103,8 @@ def finetune(
                 out = run_finetune(plan, bar, **run)
     except CsqlError as e:
         if resume is not None and anneal_steps is None and "schedule.alpha.anneal_steps=" in str(e):
-            raise CsqlError(f"{e} (the default anneal is half of this run's updates, so it follows --steps; "
-                            "give the checkpoint's value with --anneal-steps)") from None
+            raise CsqlError(f"{e.message} (the default anneal is half of this run's updates, so it follows "
+                            "--steps; give the checkpoint's value with --anneal-steps)", field=e.field) from None
         raise
     command = "csql " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = finetuned_card(plan, out, command)

@@ -25,6 +25,7 @@ from composable_sql.cli.common import (
     out_console,
     print_metrics,
     recorder,
+    set_threads,
     task_name,
 )
 from composable_sql.errors import CsqlError
@@ -79,7 +80,7 @@ def train(
         "--no-prefill", help="Start with an empty replay (no packaged pre-fill on the arm family tasks).")] = False,
 ):
     """Train a policy on a task and save it as a registry entry (or a policy folder with --out)."""
-    from composable_sql.cli.checks import check_seed
+    from composable_sql.config_fields import set_key
     from composable_sql.storage.cards import trained_card
     from composable_sql.storage.paths import check_registry_root, check_writable
     from composable_sql.storage.policy_folder import save_policy
@@ -88,11 +89,9 @@ def train(
     from composable_sql.training.progress import training_progress
 
     task = task_name(task, maze)
-    threads(threads)
-    check_seed(seed)
+    set_threads(threads)
     spec = get_task(task)
-    if (alpha is not None or reward_scale is not None) and any(
-            o.split("=", 1)[0].strip().replace("-", "_") == "alpha" for o in set_ or []):
+    if (alpha is not None or reward_scale is not None) and any(set_key(o) == "alpha" for o in set_ or []):
         raise CsqlError("give the temperature once: --alpha / --reward-scale or --set alpha=..., not both")
     if reward_scale is not None:
         if alpha is not None:
@@ -100,16 +99,12 @@ def train(
         if not reward_scale > 0:
             raise CsqlError(f"--reward-scale must be > 0 (got {reward_scale})")
         alpha = 1.0 / reward_scale
-    if alpha is not None and not alpha > 0:
-        raise CsqlError(f"--alpha must be > 0 (got {alpha})")
-    if steps is not None and steps <= 0:
-        raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
-    if eval_episodes is not None and eval_episodes < 1:
-        raise CsqlError(f"--eval-episodes must be >= 1 (got {eval_episodes})")
     loop_opts = {"eval_every": eval_every, "eval_episodes": eval_episodes, "checkpoint_every": checkpoint_every}
-    for name, val in loop_opts.items():
-        if val is not None and val < 0:
-            raise CsqlError(f"--{name.replace('_', '-')} must be >= 0 (got {val})")
+    loop = {k: v for k, v in loop_opts.items() if v is not None}
+    run_args = (task, algo, steps, seed, alpha, set_, loop, device)
+    # seed, steps, alpha, the loop values and --set: checked by the library (the error names the field, shown as its
+    # flag); before the paths (nothing is created for a bad number), again in train_on_task
+    _, algo_obj, cfg, tcfg, _ = prepare(*run_args)
     if resume is not None:
         from composable_sql.training.loop import check_checkpoint_file
 
@@ -132,9 +127,6 @@ def train(
         raise CsqlError("--name and --registry make a registry entry; they do not apply with --out")
     else:
         check_writable(out, "--out", folder=True)
-    loop = {k: v for k, v in loop_opts.items() if v is not None}
-    run_args = (task, algo, steps, seed, alpha, set_, loop, device)
-    _, algo_obj, cfg, tcfg, _ = prepare(*run_args)  # fail before the progress bar starts
     env = make_env(task)  # for the card; made now, so that tasks that cannot be combined fail before any warning
     rows = record = None
     if prefill is not None and no_prefill:

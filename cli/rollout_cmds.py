@@ -53,7 +53,7 @@ def rollout(
 ):
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
     from composable_sql.cli.checks import check_seed
-    from composable_sql.cli.common import acting_greedy, check_greedy, check_greedy_flag, load, threads
+    from composable_sql.cli.common import acting_greedy, check_greedy, check_greedy_flag, load, set_threads
     from composable_sql.recording.recorder import check_recordable, default_recording_path, record_rollouts
     from composable_sql.storage.paths import check_writable
     from composable_sql.storage.spaces import check_spaces
@@ -61,7 +61,7 @@ def rollout(
 
     if video:  # before anything imports mujoco, which picks its GL backend on import
         os.environ.setdefault("MUJOCO_GL", "egl")
-    threads(threads)
+    set_threads(threads)
     if episodes < 1:
         raise CsqlError(f"--episodes must be >= 1 (got {episodes})")
     check_seed(seed)

@@ -25,7 +25,7 @@ loads as if the field were absent; at any other value it is refused (``check_rem
 REMOVED_ALGOS = {"sql-finetune": "sql"}
 """Checkpoint ``algo`` names whose learner config is another algo's."""
 CONFIG_ALGOS = {"SQLConfig": "sql", "SoftDQNConfig": "soft-dqn"}
-"""The algo of each learner config class that lost fields (for ``--set`` of a removed field)."""
+"""The algo of each learner config class that lost fields (for an override of a removed field)."""
 REMOVED_IN = "removed in issue 36"
 
 
@@ -59,6 +59,23 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def set_key(item: str) -> str:
+    """The config field a ``key=value`` override names: its key, stripped, ``-`` as ``_`` (``"n-step = 3"``:
+    ``n_step``); the whole item when it has no ``=``."""
+    return item.split("=", 1)[0].strip().replace("-", "_")
+
+
+def split_set(item: str) -> tuple[str, str]:
+    """A ``key=value`` override as (``set_key``, the value as written, stripped); a CsqlError (field ``set``) for one
+    that is not a printable ``key=value`` with a key."""
+    if "=" not in item or not item.isprintable():  # a line break or control character: one line, quoted
+        raise CsqlError(f"expects one printable key=value, got {item!r}", field="set")
+    key, value = set_key(item), item.split("=", 1)[1].strip()
+    if not key:
+        raise CsqlError(f"expects key=value, got {item!r}", field="set")
+    return key, value
+
+
 def _coerce(value: str, typ, key: str):
     origin = typing.get_origin(typ)
     try:
@@ -72,18 +89,18 @@ def _coerce(value: str, typ, key: str):
             try:
                 return tuple(inner(v) for v in value.replace(" ", "").split(",") if v)
             except ValueError:
-                raise CsqlError(f"--set {key}={value}: expected comma-separated {inner.__name__} values, "
-                                f"e.g. {key}=256,256") from None
+                raise CsqlError(f"{key}={value}: expected comma-separated {inner.__name__} values, "
+                                f"e.g. {key}=256,256", field="set") from None
         if typ in (int, float, str):
             return typ(value)
     except ValueError:
-        raise CsqlError(f"--set {key}={value}: expected {getattr(typ, '__name__', typ)}") from None
-    raise CsqlError(f"--set {key}: this field cannot be set from the command line")
+        raise CsqlError(f"{key}={value}: expected {getattr(typ, '__name__', typ)}", field="set") from None
+    raise CsqlError(f"{key}: this field cannot be set from a key=value string", field="set")
 
 
 def apply_overrides(cfg, pairs: dict[str, object] | None = None, strings: list[str] | None = None,
                     other_fields: typing.Iterable[str] = ()):
-    """A copy of ``cfg`` with ``pairs`` (typed) and ``strings`` ("key=value") applied.
+    """A copy of ``cfg`` with ``pairs`` (typed) and ``strings`` ("key=value") applied (errors: field ``set``).
 
     ``other_fields``: names accepted elsewhere (the loop's), listed in the unknown-field message too.
     """
@@ -91,26 +108,16 @@ def apply_overrides(cfg, pairs: dict[str, object] | None = None, strings: list[s
     names = [f.name for f in dataclasses.fields(cfg)]
     updates = dict(pairs or {})
     for item in strings or []:
-        if "=" not in item or not item.isprintable():  # a line break or control character: one line, quoted
-            raise CsqlError(f"--set expects one printable key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        key = key.strip().replace("-", "_")
-        if not key:
-            raise CsqlError(f"--set expects key=value, got {item!r}")
+        key, value = split_set(item)
         if key not in names:
             if key in REMOVED_FIELDS.get(CONFIG_ALGOS.get(type(cfg).__name__, ""), {}):
-                raise CsqlError(f"--set {key}: this option was {REMOVED_IN} (no default or recipe used it; git "
-                                "keeps it)")
+                raise CsqlError(f"{key}: this option was {REMOVED_IN} (no default or recipe used it; git "
+                                "keeps it)", field="set")
             more = sorted(other_fields)
             also = f"; loop fields: {', '.join(more)}" if more else ""
-            raise CsqlError(f"--set {key}: unknown field; fields are {', '.join(names)}{also}")
-        updates[key] = _coerce(value.strip(), hints[key], key)
+            raise CsqlError(f"{key}: unknown field; fields are {', '.join(names)}{also}", field="set")
+        updates[key] = _coerce(value, hints[key], key)
     return dataclasses.replace(cfg, **updates)
-
-
-def _check(ok: bool, key: str, value, want: str) -> None:
-    if not ok:
-        raise CsqlError(f"config {key}={value!r}: must be {want}")
 
 
 POSITIVE_INTS = ("batch_size", "replay_size", "value_particles", "target_update_interval", "updates_per_step",
@@ -121,30 +128,38 @@ POSITIVE_FLOATS = ("qf_lr", "sampler_lr", "actor_lr", "lr")
 UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
 
-def validate_config(cfg) -> None:
-    """Refuse values a learner or loop cannot run with, naming the field (one-line CsqlError)."""
+def _violation(key: str, value) -> str | None:
+    """What a learner or loop field's value must be, where ``value`` is not that; None where it is fine."""
     import math
 
+    if isinstance(value, float) and not math.isfinite(value):
+        return "finite"
+    rules = {
+        **dict.fromkeys(POSITIVE_INTS, (lambda v: v >= 1, ">= 1")),
+        **dict.fromkeys(NONNEGATIVE_INTS, (lambda v: v >= 0, ">= 0")),
+        **dict.fromkeys(POSITIVE_FLOATS, (lambda v: v > 0, "> 0")),
+        **dict.fromkeys(UNIT_INTERVAL, (lambda v: 0 < v <= 1, "in (0, 1]")),
+        "gamma": (lambda v: 0 <= v < 1, "in [0, 1)"),
+        "kernel_particles": (lambda v: v >= 2, ">= 2 (a fixed and an updated particle)"),
+        "kernel_update_ratio": (lambda v: 0 < v < 1, "in (0, 1)"),
+        "hidden": (lambda v: len(v) >= 1 and all(h >= 1 for h in v), "one or more positive layer sizes"),
+        "epsilon": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+        "reward_center": (lambda v: 0 <= v <= 1, "in [0, 1] (0: off)"),
+    }
+    ok, want = rules.get(key, (lambda v: True, ""))
+    return None if ok(value) else want
+
+
+def validate_config(cfg) -> None:
+    """Refuse values a learner or loop cannot run with, naming the field (one-line CsqlError)."""
     for key, value in dataclasses.asdict(cfg).items():
-        if isinstance(value, float) and not math.isfinite(value):
-            _check(False, key, value, "finite")
-        if key in POSITIVE_INTS:
-            _check(value >= 1, key, value, ">= 1")
-        elif key in NONNEGATIVE_INTS:
-            _check(value >= 0, key, value, ">= 0")
-        elif key in POSITIVE_FLOATS:
-            _check(value > 0, key, value, "> 0")
-        elif key in UNIT_INTERVAL:
-            _check(0 < value <= 1, key, value, "in (0, 1]")
-        elif key == "gamma":
-            _check(0 <= value < 1, key, value, "in [0, 1)")
-        elif key == "kernel_particles":
-            _check(value >= 2, key, value, ">= 2 (a fixed and an updated particle)")
-        elif key == "kernel_update_ratio":
-            _check(0 < value < 1, key, value, "in (0, 1)")
-        elif key == "hidden":
-            _check(len(value) >= 1 and all(h >= 1 for h in value), key, value, "one or more positive layer sizes")
-        elif key == "epsilon":
-            _check(0 <= value <= 1, key, value, "in [0, 1]")
-        elif key == "reward_center":
-            _check(0 <= value <= 1, key, value, "in [0, 1] (0: off)")
+        if (want := _violation(key, value)) is not None:
+            raise CsqlError(f"config {key}={value!r}: must be {want}")
+
+
+def validate_values(values: typing.Mapping[str, object]) -> None:
+    """``validate_config``'s rules on field values given as arguments (``eval_episodes=0``): a CsqlError whose
+    ``field`` is the first bad one (``eval_episodes must be >= 1 (got 0)``)."""
+    for key, value in values.items():
+        if (want := _violation(key, value)) is not None:
+            raise CsqlError(f"must be {want} (got {value!r})", field=key)

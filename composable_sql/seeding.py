@@ -8,9 +8,18 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
+from composable_sql.errors import CsqlError
+
 TRAIN_EPISODES, EVAL_EPISODES = 0, 1
 MAX_SEED = 2**32 - 1
 """Seeds are passed to numpy, torch and the simulators; 32 bits fit all of them (and seed + offsets)."""
+
+
+def check_seed(seed: int) -> int:
+    """A run seed between 0 and ``MAX_SEED`` (a CsqlError naming the field ``seed`` otherwise)."""
+    if not 0 <= seed <= MAX_SEED:
+        raise CsqlError(f"must be between 0 and {MAX_SEED} (got {seed})", field="seed")
+    return seed
 
 
 def episode_seed(seed: int, stream: int, index: int) -> int:

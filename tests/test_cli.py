@@ -493,3 +493,35 @@ def test_registry_json_output_is_strict_json_for_unbounded_spaces(tmp_path):
         out = json.loads(res.stdout, parse_constant=refuse)
         if cmd[1] == "show":
             assert out["observation_space"]["low"] == [None, None] and out["name"] == "free"
+
+
+def test_library_errors_name_fields_and_the_cli_shows_the_commands_flags(tmp_path):
+    """Below the CLI a CsqlError names the argument or field (``steps must be ...``); the CLI prints the command's
+    flag for it (``--steps must be ...``), and the fields the message quotes (`` `name` ``) likewise."""
+    import pickle
+
+    from composable_sql.config_fields import set_key, split_set
+    from composable_sql.errors import CsqlError
+    from composable_sql.training.algos import prepare
+
+    with pytest.raises(CsqlError) as err:
+        prepare("multigoal", "sql", 0)
+    assert err.value.field == "steps" and str(err.value) == "steps must be a positive number of env steps (got 0)"
+    with pytest.raises(CsqlError, match=r"^set bogus: unknown field"):
+        prepare("multigoal", "sql", 10, overrides=["bogus=1"])
+    with pytest.raises(CsqlError, match=r"^set steps: give it as `steps` N"):
+        prepare("multigoal", "sql", 10, overrides=["steps=5"])
+    assert str(CsqlError("plain")) == "plain" and CsqlError("plain").field is None
+    again = pickle.loads(pickle.dumps(CsqlError("must be >= 1 (got 0)", field="eval_episodes")))
+    assert again.field == "eval_episodes" and str(again) == "eval_episodes must be >= 1 (got 0)"
+    assert set_key(" n-step = 3") == "n_step" and split_set("hidden = 8,8 ") == ("hidden", "8,8")
+    with pytest.raises(CsqlError, match="^set expects key=value"):
+        split_set("=3")
+    # the CLI: a field the command has a flag for is shown as the flag (a multi-word one too) ...
+    res = runner.invoke(app, ["finetune", "--init", "x", "--task", "point-reach-up", "--noise-samples", "4",
+                              "--noise-samples-final", "9", "--registry", str(tmp_path / "reg")])
+    assert res.exit_code == 1 and "error: --noise-samples-final must be in [1, --noise-samples=4] (got 9)" in res.stderr
+    # ... and one it has no flag for keeps the library's name
+    from composable_sql.cli.common import cli_message
+
+    assert cli_message(CsqlError("must be >= 1 (got 0)", field="eval_episodes")) == "eval_episodes must be >= 1 (got 0)"

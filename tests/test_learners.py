@@ -168,9 +168,9 @@ def test_setting_a_removed_field_says_it_was_removed():
     from composable_sql.errors import CsqlError
     from composable_sql.training.algos import prepare
 
-    with pytest.raises(CsqlError, match="--set twin_q: this option was removed in issue 36"):
+    with pytest.raises(CsqlError, match="set twin_q: this option was removed in issue 36"):
         prepare("multigoal", "sql", overrides=["twin_q=true"])
-    with pytest.raises(CsqlError, match="--set fourier: this option was removed"):
+    with pytest.raises(CsqlError, match="set fourier: this option was removed"):
         prepare("maze-two-routes", "soft-dqn", overrides=["fourier=2"])
-    with pytest.raises(CsqlError, match="--set twin_q: unknown field"):  # DDPG never had it
+    with pytest.raises(CsqlError, match="set twin_q: unknown field"):  # DDPG never had it
         prepare("multigoal", "ddpg", overrides=["twin_q=true"])

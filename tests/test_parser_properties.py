@@ -18,7 +18,7 @@ from composable_sql.learners.ddpg import DDPGConfig
 from composable_sql.learners.sql import SQLConfig
 from composable_sql.seeding import MAX_SEED
 from composable_sql.storage.registry import entry_name_for_task, is_ref, parse_ref, validate_name
-from composable_sql.sweep.grid import MAX_SWEEP_SEEDS, OWN_FLAGS, parse_grid, parse_list, parse_seeds, parse_sets
+from composable_sql.sweep.grid import MAX_SWEEP_SEEDS, OWN_FIELDS, parse_grid, parse_list, parse_seeds, parse_sets
 from composable_sql.tasks.maze import MazeEnv, parse_maze
 from composable_sql.training.algos import prepare
 
@@ -217,13 +217,13 @@ LIST_TEXT = st.text() | st.lists(st.sampled_from(["a", "b", " a ", "", " ", "x\n
 
 
 @SETTINGS
-@given(LIST_TEXT, st.sampled_from(["--task", "--algo"]))
-def test_any_sweep_list_parses_or_is_a_one_line_error_naming_the_text(text, flag):
-    msg = _sweep_error(parse_list, text, flag)
+@given(LIST_TEXT, st.sampled_from(["task", "algo"]))
+def test_any_sweep_list_parses_or_is_a_one_line_error_naming_the_text(text, field):
+    msg = _sweep_error(parse_list, text, field)
     if msg is not None:
-        assert msg.startswith(f"{flag} {text!r}: ")
+        assert msg.startswith(f"{field} {text!r}: ")
     else:
-        items = parse_list(text, flag)
+        items = parse_list(text, field)
         assert items and len(set(items)) == len(items) and all(x and x == x.strip() and "," not in x for x in items)
 
 
@@ -236,7 +236,7 @@ PAD = st.sampled_from(["", " ", "  ", "\t"])
 @given(st.lists(TOKEN, min_size=1, max_size=5, unique=True), st.data())
 def test_a_sweep_list_written_with_any_spacing_gives_its_items(items, data):
     text = ",".join(data.draw(PAD) + x + data.draw(PAD) for x in items)
-    assert parse_list(text, "--task") == items
+    assert parse_list(text, "task") == items
 
 
 SEED_ITEMS = st.sampled_from(["0", "1", "7", "0-3", "2-2", "5-2", "-1", "1-", "x", "", " 3 ", "1.5", "٣", "²", "007",
@@ -249,7 +249,7 @@ SEED_TEXT = st.text() | st.lists(SEED_ITEMS, min_size=1, max_size=4).map(",".joi
 def test_any_seeds_text_parses_or_is_a_one_line_error_naming_the_text(text):
     msg = _sweep_error(parse_seeds, text)
     if msg is not None:
-        assert msg.startswith(f"--seeds {text!r}: ")
+        assert msg.startswith(f"seeds {text!r}: ")
     else:
         seeds = parse_seeds(text)
         assert seeds and len(set(seeds)) == len(seeds) and all(0 <= s <= MAX_SEED for s in seeds)
@@ -319,14 +319,14 @@ def _names_an_item(msg: str, items: list[str]) -> bool:
 def test_any_grid_parses_or_is_a_one_line_error_naming_the_bad_item(items):
     msg = _sweep_error(parse_grid, items, {"hidden"})
     if msg is not None:
-        assert msg.startswith("--grid ") and _names_an_item(msg, items), msg
+        assert msg.startswith("grid ") and _names_an_item(msg, items), msg
     else:
         axes = parse_grid(items, {"hidden"})
         assert len(axes) == len(items) and len({k for k, _ in axes}) == len(axes)
-        assert all(k.isidentifier() and k not in OWN_FLAGS and v and len(set(v)) == len(v) for k, v in axes)
+        assert all(k.isidentifier() and k not in OWN_FIELDS and v and len(set(v)) == len(v) for k, v in axes)
 
 
-FIELD = st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True).filter(lambda k: k not in OWN_FLAGS)
+FIELD = st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True).filter(lambda k: k not in OWN_FIELDS)
 VALUE = TOKEN.filter(lambda v: not set(v) & set(",;"))
 
 
@@ -348,15 +348,15 @@ def test_a_grid_written_with_any_spacing_gives_its_axes(axes, data):
 def test_any_set_of_a_sweep_parses_or_is_a_one_line_error_naming_the_bad_item(items, grid_keys):
     msg = _sweep_error(parse_sets, items, grid_keys)
     if msg is not None:
-        assert msg.startswith("--set ") and _names_an_item(msg, items), msg
+        assert msg.startswith("set ") and _names_an_item(msg, items), msg
     else:
         assert parse_sets(items, grid_keys) == items
 
 
 @pytest.mark.parametrize("fn, items, bad", [
     (parse_grid, ["a\nb=1", "a\nb=2"], r"'a\nb'"), (parse_grid, ["al pha=1"], "'al pha'"),
-    (parse_sets, ["a\nb=1", "a\nb=2"], r"'a\nb'"), (parse_grid, ["seed=1,2"], "--seeds"),
-    (parse_grid, ["alpha=1", "alpha=2"], "this axis is given twice"), (parse_sets, ["alpha=1"], "--grid axis"),
+    (parse_sets, ["a\nb=1", "a\nb=2"], r"'a\nb'"), (parse_grid, ["seed=1,2"], "`seeds`"),
+    (parse_grid, ["alpha=1", "alpha=2"], "this axis is given twice"), (parse_sets, ["alpha=1"], "`grid` axis"),
 ])
 def test_a_bad_grid_or_set_key_is_a_one_line_error_naming_it(fn, items, bad):
     msg = _sweep_error(fn, items, {"alpha"} if fn is parse_sets else set())

@@ -8,7 +8,7 @@ constituent soft Q-functions Q_i, weights w_i and Q_Sigma = sum_i w_i Q_i, the p
                                                                      the n-policy D_n for n > 2)
 
 with every V an importance-sampled soft value on the *same* M uniform actions on [-1, 1]^A
-(``soft_value.soft_value_importance``; common random numbers, as in ``bounds.renyi_half_importance``).
+(``maxent.soft_value.soft_value_importance``; common random numbers, as in ``maxent.divergence.renyi_half_importance``).
 Both are in **reward units** (alpha * nats). Lemma 1 and the gap bound give
   Q_Sigma(s, a) - C(s, a) <= Q*_C(s, a) <= Q_Sigma(s, a),   C = gamma E_{s'}[(1 - term)(step(s') + max_a' C(s', a'))],
 and Theorem 1 gives Q^{pi_Sigma}_C >= Q*_C - D with D = gamma E_{s'}[(1 - term) E_{a' ~ pi_Sigma}(C + D)(s', a')]

@@ -164,13 +164,15 @@ def compose_entry(
     ``.pt`` parent), ``weights``, ``fit``, ``bounds`` (reward units) and ``metrics`` (evaluation on the combined
     task, when it resolves).
     lr: the sampler fit's learning rate (None: 1e-3, or ``CORRECTED_FIT_LR`` with ``correct``).
-    correct: fit the divergence correction C on the parents' stored transitions (``compose.add_correction``; the
+    correct: fit the divergence correction C on the parents' stored transitions (``qsum.add_correction``; the
     energy becomes Q_Sigma - C; its diagnostics go to ``correction``): ``fit_steps`` sampler steps on Q_Sigma, then
     C, then ``fit_steps`` more on Q_Sigma - C. None: whenever the composition is continuous and every parent stores
     transitions (else a note on the card says why not); True: required (an error if a parent stores none).
     greedy: the acting mode recorded on the card (``acting``) and used by the evaluation: best of N candidates by
     energy (``EnergyPolicy.act(greedy=N)``); None: ``COMPOSED_GREEDY`` for continuous compositions; 0: sampled.
     """
+    if fit_steps < 0:
+        raise CsqlError(f"must be >= 0 (got {fit_steps})", field="fit_steps")
     cards = [p.card for p in parents]
     check_compatible(cards, [p.ref for p in parents])
     w = resolve_weights(len(parents), weights)
@@ -195,14 +197,14 @@ def compose_entry(
         raise CsqlError("greedy acting (best of N by energy) is for continuous compositions")
     if discrete:
         if correct:
-            raise CsqlError("--correct is for continuous compositions (a discrete composition's Q is a table; "
-                            "its exact bounds are on the card)")
+            raise CsqlError("is for continuous compositions (a discrete composition's Q is a table; "
+                            "its exact bounds are on the card)", field="correct")
         policy = compose(policies, w)
         bound = discrete_bound_report(policy, task) if bounds else None
     else:
         if fit_steps > 0 and states is None:
             raise CsqlError("the parents store no replay states, so the composed sampler cannot be fitted "
-                            "(retrain them with a state sample, or pass --fit-steps 0)")
+                            "(retrain them with a state sample, or pass `fit_steps` 0)")
         anew = "a C is fitted for this composition" if correct else "--correct fits a C for this composition"
         notes += [f"{p.ref}'s divergence correction C is not carried over: this composition adds its Q_i only "
                   f"({anew})" for p in parents if getattr(p.policy, "correction", None) is not None]
@@ -276,8 +278,8 @@ def _union_transitions(parents: list[Parent]) -> dict[str, np.ndarray]:
 def _check_transitions(parents: list[Parent]) -> None:
     missing = [p.ref for p in parents if p.transitions is None]
     if missing:
-        raise CsqlError(f"--correct needs every parent's transition sample; {', '.join(missing)} stores none "
-                        "(train it with csql train to get one)")
+        raise CsqlError(f"needs every parent's transition sample; {', '.join(missing)} stores none "
+                        "(train it with csql train to get one)", field="correct")
 
 
 def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:

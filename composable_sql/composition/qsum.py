@@ -65,7 +65,7 @@ def parse_weights(text: str | None) -> list[float] | None:
     try:
         return [float(x) for x in text.split(",")]
     except ValueError:
-        raise CsqlError(f"--weights must be comma-separated numbers, e.g. 0.5,0.5 (got {text!r})") from None
+        raise CsqlError(f"must be comma-separated numbers, e.g. 0.5,0.5 (got {text!r})", field="weights") from None
 
 
 COMPATIBLE_FIELDS = ("action", "observation_space", "action_space", "alpha", "gamma")
@@ -311,7 +311,7 @@ def fit_composed_sampler(
     The Q-networks stay frozen. Returns a :class:`FitResult`.
     """
     if steps < 0:
-        raise CsqlError(f"--fit-steps must be >= 0 (got {steps})")
+        raise CsqlError(f"must be >= 0 (got {steps})", field="steps")
     dev = policy.device
     obs_all = torch.as_tensor(np.asarray(states, np.float32), device=dev).reshape(-1, policy.obs_dim)
     if obs_all.shape[0] == 0 and steps > 0:

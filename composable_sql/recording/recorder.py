@@ -34,9 +34,8 @@ import numpy as np
 import torch
 
 from composable_sql.errors import CsqlError
-from composable_sql.evaluation import act
+from composable_sql.evaluation import rollout, step_success
 from composable_sql.recording.mujoco_scene import BACKDROP
-from composable_sql.seeding import EVAL_EPISODES, episode_seed
 
 VALUE_SAMPLES = 64
 """Default uniform actions per state for the recorded soft value V(s) (importance sampling, docs/design.md;
@@ -133,10 +132,10 @@ def value_series(
 
     ``q``: Q(s_k, a_k) of the chosen actions [T]; ``soft_v``: V(s_k) = alpha log INT exp(Q/alpha) da,
     importance-sampled with ``value_samples`` uniform actions [T]
-    (V ~= alpha [logsumexp_j(Q(s, a_j)/alpha - log q(a_j)) - log M], ``soft_value.soft_value_importance``).
+    (V ~= alpha [logsumexp_j(Q(s, a_j)/alpha - log q(a_j)) - log M], ``maxent.soft_value.soft_value_importance``).
     For a ComposedPolicy also ``q_parts``: each constituent's Q_i(s_k, a_k) [n, T], and ``gap`` / ``lemma1``
     as (rows, values): the per-state terms g(s) = sum_i w_i V_i - V_Sigma and alpha D(s) = sum_i V_i - n V_mean of
-    ``bounds_continuous.composition_steps_importance`` (reward units), every ``divergence_every`` rows.
+    ``composition.bounds.composition_steps_importance`` (reward units), every ``divergence_every`` rows.
     """
     from composable_sql.composition.qsum import ComposedPolicy
 
@@ -205,7 +204,7 @@ class _Renderer:
 
 
 SCENE_CONTENTS = ["+ $origin/**", f"- /{BACKDROP}/**"]
-"""The 3-D view's contents (origin ``world``): everything but the backdrop (``mujoco_scene.BACKDROP``:
+"""The 3-D view's contents (origin ``world``): everything but the backdrop (``recording.mujoco_scene.BACKDROP``:
 an arena's floor and walls, mocap handles), so that the view's default camera, which frames the
 bounding box of what the view shows, frames the workspace: the table, the arm, the objects, the
 ``markers()`` (column, target region, workspace box), the target and the end-effector path."""
@@ -258,9 +257,10 @@ def record_rollouts(
 ) -> RecordingSummary:
     """Roll ``policy`` out for ``episodes`` episodes and write them to the ``.rrd`` at ``path``.
 
-    Episode i resets with ``episode_seed(seed, EVAL_EPISODES, i)`` and the action noise comes from a
-    generator seeded with ``seed``: the same episodes as ``evaluation.rollout`` / ``csql eval``
-    (the value estimates use a generator of their own, so they do not change the actions).
+    The episodes are ``evaluation.rollout``'s (its loop, with the recording in its hooks): episode i resets with
+    ``episode_seed(seed, EVAL_EPISODES, i)`` and the action noise comes from a generator seeded with ``seed``, the
+    same episodes as ``csql eval`` (the value estimates use a generator of their own, so they do not change the
+    actions); an episode's ``success`` is ``evaluation.step_success`` at some step.
     ``part_names`` labels a ComposedPolicy's constituents (default q0, q1, ...); their per-state
     divergence terms cost 1024 Q evaluations per constituent and state, so they are computed every
     ``divergence_every`` steps (None: every ceil(T / DIVERGENCE_POINTS) steps of a T-step episode).
@@ -310,75 +310,20 @@ def record_rollouts(
     if scene is not None:
         scene.log_static(rec)
     record_s = time.perf_counter() - t_record
-    rollout_s = 0.0
 
-    act_gen = torch.Generator(device=policy.device).manual_seed(seed)  # as evaluation.rollout
-    value_gen = torch.Generator(device=policy.device).manual_seed(seed + 1)
-    summaries, step0, div_used = [], 0, 0
+    # the episodes of evaluation.rollout (its seeds, its action generator); the value estimates use a generator
+    # of their own, so they do not change the actions
+    hooks = _RecordingHooks(rec, policy, base, model_data, scene, renderer, video_every, divergence_every,
+                            value_samples, part_paths if composed else [],
+                            torch.Generator(device=policy.device).manual_seed(seed + 1), record_s)
     try:
-        for i in range(episodes):
-            ep_seed = episode_seed(seed, EVAL_EPISODES, i)
-            buf, r0 = EpisodeBuffer(), time.perf_counter()
-            obs, info = env.reset(seed=ep_seed)
-            if model_data is not None:  # a reset may rebuild the simulation's data (robosuite hard resets)
-                model_data = base.mujoco_model_data()
-            succeeded, colliding, collisions = False, False, 0
-            while True:
-                action = act(policy, obs, act_gen, deterministic, greedy)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                r1 = time.perf_counter()
-                rollout_s += r1 - r0
-                k = len(buf)
-                buf.obs.append(np.asarray(obs, np.float32).reshape(-1))
-                buf.actions.append(np.asarray(action, np.float32).reshape(-1))
-                buf.rewards.append(float(reward))
-                for name, v in (info.get("reward_terms") or {}).items():
-                    buf.terms.setdefault(str(name), [math.nan] * k).append(float(v))
-                for vals in buf.terms.values():  # a term missing at this step is NaN
-                    if len(vals) < k + 1:
-                        vals.append(math.nan)
-                pos = position_3d(info)
-                if pos is not None:
-                    buf.eef.append(pos)
-                if buf.target is None and "target" in info:
-                    buf.target = np.asarray(info["target"], np.float32).reshape(-1)
-                if scene is not None:
-                    p, q = scene.poses(model_data[1])
-                    buf.positions.append(p)
-                    buf.quats.append(q)
-                if renderer is not None and k % video_every == 0:
-                    buf.frames.append((k, renderer.frame(model_data[1])))
-                if bool(info.get("success", info.get("is_success", False))) and not succeeded:
-                    succeeded = True
-                    buf.events.append((k, "INFO", f"episode {i}: success at step {k}"))
-                hit = bool(info.get("collision", False))
-                if hit and not colliding:
-                    collisions += 1
-                    buf.events.append((k, "WARN", f"episode {i}: collision at step {k}"))
-                colliding = hit
-                r0 = time.perf_counter()
-                record_s += r0 - r1
-                if terminated or truncated:
-                    break
-                obs = next_obs
-            buf.markers = _markers(base)
-            t0 = time.perf_counter()
-            row = {"episode": i, "seed": ep_seed, "return": float(np.sum(buf.rewards)), "length": len(buf),
-                   "success": succeeded}
-            if "collision" in info:
-                row["collisions"] = collisions
-            summaries.append(row)
-            every = divergence_every or max(1, math.ceil(len(buf) / DIVERGENCE_POINTS))
-            div_used = max(div_used, every)
-            _send_episode(rec, buf, i, step0, policy, value_gen, scene, every, value_samples,
-                          part_paths if composed else [])
-            step0 += len(buf)
-            record_s += time.perf_counter() - t0
+        rollout(policy, env, episodes, seed, deterministic, greedy=greedy,
+                on_reset=hooks.reset, on_step=hooks.step, on_episode=hooks.end)
         t0 = time.perf_counter()
         rec.flush(blocking=True)
         rec.disconnect()
         os.replace(tmp, path)
-        record_s += time.perf_counter() - t0
+        hooks.record_s += time.perf_counter() - t0
     except BaseException:
         rec.disconnect()
         tmp.unlink(missing_ok=True)  # no half-written recording left behind; an existing ``path`` is untouched
@@ -386,7 +331,86 @@ def record_rollouts(
     finally:
         if renderer is not None:
             renderer.close()
-    return RecordingSummary(path, summaries, step0, rollout_s, record_s, composed, div_used if composed else None)
+    return RecordingSummary(path, hooks.rows, hooks.step0, hooks.rollout_s, hooks.record_s, composed,
+                            hooks.div_used if composed else None)
+
+
+class _RecordingHooks:
+    """``evaluation.rollout``'s hooks while recording: buffer each step (``step``), send each episode when it ends
+    (``end``). The clock splits the time into acting and env stepping (``rollout_s``, from the end of the last piece
+    of recording work to the next step's return: resets included) and what the recording adds (``record_s``)."""
+
+    def __init__(self, rec, policy, base, model_data, scene, renderer, video_every: int,
+                 divergence_every: int | None, value_samples: int, part_paths: list[str], value_gen: torch.Generator,
+                 record_s: float):
+        self.rec, self.policy, self.base, self.model_data, self.scene = rec, policy, base, model_data, scene
+        self.renderer, self.video_every, self.divergence_every = renderer, video_every, divergence_every
+        self.value_samples, self.part_paths, self.value_gen = value_samples, part_paths, value_gen
+        self.rows: list[dict] = []
+        """``RecordingSummary.episodes``."""
+        self.step0, self.div_used = 0, 0
+        self.rollout_s, self.record_s = 0.0, record_s
+        self.mark = time.perf_counter()
+
+    def reset(self, episode: int, ep_seed: int, obs, info: dict) -> None:
+        if self.model_data is not None:  # a reset may rebuild the simulation's data (robosuite hard resets)
+            self.model_data = self.base.mujoco_model_data()
+        self.buf, self.seed = EpisodeBuffer(), ep_seed
+        self.succeeded, self.colliding, self.collisions = False, False, 0
+
+    def step(self, episode: int, obs, action, reward: float, info: dict) -> None:
+        """Row k = the decision at s_k (``obs``) and its result (``reward``, ``info``, the poses after the step)."""
+        r1 = time.perf_counter()
+        self.rollout_s += r1 - self.mark
+        buf = self.buf
+        k = len(buf)
+        buf.obs.append(np.asarray(obs, np.float32).reshape(-1))
+        buf.actions.append(np.asarray(action, np.float32).reshape(-1))
+        buf.rewards.append(reward)
+        for name, v in (info.get("reward_terms") or {}).items():
+            buf.terms.setdefault(str(name), [math.nan] * k).append(float(v))
+        for vals in buf.terms.values():  # a term missing at this step is NaN
+            if len(vals) < k + 1:
+                vals.append(math.nan)
+        pos = position_3d(info)
+        if pos is not None:
+            buf.eef.append(pos)
+        if buf.target is None and "target" in info:
+            buf.target = np.asarray(info["target"], np.float32).reshape(-1)
+        if self.scene is not None:
+            p, q = self.scene.poses(self.model_data[1])
+            buf.positions.append(p)
+            buf.quats.append(q)
+        if self.renderer is not None and k % self.video_every == 0:
+            buf.frames.append((k, self.renderer.frame(self.model_data[1])))
+        if step_success(info) and not self.succeeded:  # the first step that counts the episode a success
+            self.succeeded = True
+            buf.events.append((k, "INFO", f"episode {episode}: success at step {k}"))
+        hit = bool(info.get("collision", False))
+        if hit and not self.colliding:
+            self.collisions += 1
+            buf.events.append((k, "WARN", f"episode {episode}: collision at step {k}"))
+        self.colliding = hit
+        self.mark = time.perf_counter()
+        self.record_s += self.mark - r1
+
+    def end(self, episode: int, success: bool, info: dict) -> None:
+        """The episode's summary row, then the episode sent (``_send_episode``)."""
+        t0 = time.perf_counter()
+        buf = self.buf
+        buf.markers = _markers(self.base)
+        row = {"episode": episode, "seed": self.seed, "return": float(np.sum(buf.rewards)), "length": len(buf),
+               "success": success}
+        if "collision" in info:
+            row["collisions"] = self.collisions
+        self.rows.append(row)
+        every = self.divergence_every or max(1, math.ceil(len(buf) / DIVERGENCE_POINTS))
+        self.div_used = max(self.div_used, every)
+        _send_episode(self.rec, buf, episode, self.step0, self.policy, self.value_gen, self.scene, every,
+                      self.value_samples, self.part_paths)
+        self.step0 += len(buf)
+        self.mark = time.perf_counter()
+        self.record_s += self.mark - t0
 
 
 def _send_episode(rec, buf: EpisodeBuffer, episode: int, step0: int, policy, gen, scene, divergence_every: int,
@@ -499,7 +523,7 @@ def _safe(name: str) -> str:
 
 
 class PeriodicRecorder:
-    """``on_eval`` callback for ``training.train``: one recorded evaluation episode every ``every`` env steps.
+    """``on_eval`` callback for ``training.loop.train``: one recorded evaluation episode every ``every`` env steps.
 
     Recordings happen at evaluation points: at the first evaluation at or after each multiple of
     ``every`` (so with ``every`` a multiple of ``eval_every`` exactly every ``every`` steps), and at

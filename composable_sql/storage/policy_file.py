@@ -36,6 +36,7 @@ from composable_sql.storage.policy_folder import (
     STATES_FILE,
     TRANSITIONS_FILE,
     WEIGHTS_FILE,
+    already_exists,
     check_replay_arrays,
     policy_builder,
     verify_policy,
@@ -57,7 +58,7 @@ def export_pt(folder: str | Path, file: str | Path, overwrite: bool = False) -> 
     if file.suffix != ".pt":
         raise CsqlError(f"an export file must end in .pt (got {file})")
     if file.exists() and not overwrite:
-        raise CsqlError(f"{file} already exists; choose another -o or pass --overwrite")
+        raise already_exists(file, "file")
     card = verify_policy(folder)
     blob: dict = {"csql_export": PT_FORMAT, "card": json.dumps(card), "weights": load_file(folder / WEIGHTS_FILE)}
     if (folder / STATES_FILE).is_file():

@@ -172,7 +172,7 @@ def check_weights(policy: torch.nn.Module, then: str = "") -> None:
 
 
 LAST_VERSION_MARK = ".last_version"
-"""``registry.LAST_VERSION_FILE`` (the registry imports this module): a registry name folder holds it."""
+"""``storage.registry.LAST_VERSION_FILE`` (the registry imports this module): a registry name folder holds it."""
 
 
 def stored_folder_around(path: str | Path, root_too: bool = True) -> str | None:
@@ -192,17 +192,24 @@ def stored_folder_around(path: str | Path, root_too: bool = True) -> str | None:
     return None
 
 
-def check_not_inside_stored(path: str | Path, flag: str, root_too: bool = True) -> None:
+def already_exists(path: Path | str, name: str) -> CsqlError:
+    """The refusal of an output ``path`` (argument or field ``name``; a flag the CLI passed, such as ``-o``, as it is)
+    that exists, without ``overwrite``; the CLI shows its flags for the quoted names."""
+    shown = f"`{name}`" if name.isidentifier() else name
+    return CsqlError(f"{path} already exists; choose another {shown} or pass `overwrite`")
+
+
+def check_not_inside_stored(path: str | Path, name: str, root_too: bool = True) -> None:
     """Refuse an output path inside a registry or a policy folder: they are written by the registry and the
     policy writer only, so that a typo never overwrites or adds to what is stored (``root_too`` False: a path
     directly in a registry root is allowed, as the registry's own save folders are)."""
     where = stored_folder_around(path, root_too)
     if where:
-        raise CsqlError(f"{flag} {path} is {where}; stored policies are written only by the registry and "
-                        "csql's policy writer (choose a path outside it)")
+        raise CsqlError(f"{path} is {where}; stored policies are written only by the registry and "
+                        "csql's policy writer (choose a path outside it)", field=name)
 
 
-def check_policy_out(path: str | Path, overwrite: bool, flag: str = "--out") -> None:
+def check_policy_out(path: str | Path, overwrite: bool, name: str = "out") -> None:
     """A policy folder may be written at ``path``: a new path, or (``overwrite``) an existing policy folder.
 
     Refused, so that a typo never deletes anything else: a file; an existing folder without ``overwrite``; a folder
@@ -210,19 +217,19 @@ def check_policy_out(path: str | Path, overwrite: bool, flag: str = "--out") -> 
     registry name folder (versions are written by the registry only, and never replaced).
     """
     path = Path(path)
-    check_not_inside_stored(path, flag, root_too=False)  # the registry saves through here, into its root
+    check_not_inside_stored(path, name, root_too=False)  # the registry saves through here, into its root
     if not path.exists():
         return
     if not path.is_dir():
-        raise CsqlError(f"{flag} {path} is a file, not a policy folder")
+        raise CsqlError(f"{path} is a file, not a policy folder", field=name)
     if not overwrite:
-        raise CsqlError(f"{path} already exists; choose another {flag} or pass --overwrite")
+        raise already_exists(path, name)
     cwd = Path.cwd().resolve()
     if path.resolve() == cwd or path.resolve() in cwd.parents:
-        raise CsqlError(f"{flag} {path} is the current folder or above it; choose a new folder")
+        raise CsqlError(f"{path} is the current folder or above it; choose a new folder", field=name)
     if not (path / CARD_FILE).is_file() and any(path.iterdir()):  # an empty folder risks nothing
-        raise CsqlError(f"{flag} {path} is a folder but not a policy folder (no {CARD_FILE}); --overwrite "
-                        "replaces policy folders only")
+        raise CsqlError(f"{path} is a folder but not a policy folder (no {CARD_FILE}); `overwrite` "
+                        "replaces policy folders only", field=name)
 
 
 def _finite_or_none(o):
@@ -325,7 +332,7 @@ def _box_size(space: dict) -> int | None:
 
 
 CARD_KINDS = ("trained", "finetuned", "composed", "solved")
-"""What made a policy (``cards.trained_card``'s kind, composition_entry, csql solve)."""
+"""What made a policy (``storage.cards.trained_card``'s kind, composition_entry, csql solve)."""
 
 
 def check_card_fits_policy(card: dict, policy: torch.nn.Module, path: str | Path) -> None:
@@ -335,7 +342,7 @@ def check_card_fits_policy(card: dict, policy: torch.nn.Module, path: str | Path
     a number >= 0 (a composed card's alpha is its parents', not always its policy's, so only the
     range is checked), a Box observation/action space of the networks' sizes, the policy spec's own alpha,
     the action kind and the card's kind; and that its learner config names no removed option at a value other
-    than the one runs now behave as (``config_docs.check_removed_fields``: such a policy was trained by code that
+    than the one runs now behave as (``config_fields.check_removed_fields``: such a policy was trained by code that
     is gone).
     """
     alpha = card.get("alpha")

@@ -248,7 +248,7 @@ class Registry:
         so that the entry stays under ``max_entry_bytes``; the card's
         ``replay_state_sample`` then says how many rows were kept. ``transitions`` (optional
         obs/act/next_obs/terminated arrays, for the composition bounds) is stored as a second
-        payload (``policy_io.TRANSITIONS_FILE``); its size counts against the limit first, and it
+        payload (``storage.policy_folder.TRANSITIONS_FILE``); its size counts against the limit first, and it
         is itself cut to a random ``TRANSITION_SHARE`` of what the limit leaves (a composed entry's
         union of its parents' samples can be larger than either), recorded as ``replay_transition_sample``.
         """

@@ -1,6 +1,6 @@
-"""The grid of a sweep: tasks x algos x ``--grid`` settings x seeds, one ``Trial`` per point.
+"""The grid of a sweep: tasks x algos x ``grid`` settings x seeds, one ``Trial`` per point.
 
-No Ray here: parsing (``--seeds 0-9``, ``--grid KEY=V1,V2``, ``;`` between values of list-valued fields such as
+No Ray here: parsing (``seeds`` ``0-9``, ``grid`` ``KEY=V1,V2``, ``;`` between values of list-valued fields such as
 ``hidden=64,64;128,128``), expansion in a fixed order, and the registry entry name of each trial
 (``<task>-<setting-slug>-s<seed>``, never shared by two trials of a sweep). Checking the values against the
 learners' configs is ``sweep_plan``'s job (through ``composable_sql.training.algos.prepare``).
@@ -14,15 +14,16 @@ import re
 import typing
 from dataclasses import asdict, dataclass, fields
 
+from composable_sql.config_fields import set_key
 from composable_sql.errors import CsqlError
 
 PEER_ALGOS = ("sb3-sac", "sb3-ddpg")
-"""Stable-Baselines3 learners run beside ours (``sweep_peers``); they take no ``--grid`` axes or learner fields."""
+"""Stable-Baselines3 learners run beside ours (``sweep_peers``); they take no ``grid`` axes or learner fields."""
 MAX_SWEEP_SEEDS = 10_000
-"""The most seeds ``--seeds`` takes (each is a trial per task and setting; a typo like ``0-99999999`` is refused
+"""The most seeds ``seeds`` takes (each is a trial per task and setting; a typo like ``0-99999999`` is refused
 before it is expanded)."""
-OWN_FLAGS = {"seed": "--seeds", "steps": "--steps", "task": "--task", "algo": "--algo", "init": "--init"}
-"""Keys that have their own sweep flag (not ``--grid`` or ``--set`` axes)."""
+OWN_FIELDS = {"seed": "seeds", "steps": "steps", "task": "task", "algo": "algo", "init": "init"}
+"""Keys that have their own sweep option (``SweepOptions`` field; not ``grid`` or ``set`` axes)."""
 
 
 @dataclass(frozen=True)
@@ -33,9 +34,9 @@ class Trial:
     algo: str
     seed: int
     setting: tuple[tuple[str, str], ...] = ()
-    """This trial's ``--grid`` values (key, value as written), in axis order."""
+    """This trial's ``grid`` values (key, value as written), in axis order."""
     sets: tuple[str, ...] = ()
-    """The sweep's ``--set key=value`` overrides (the same for every trial)."""
+    """The sweep's ``set`` overrides (``key=value``) (the same for every trial)."""
     steps: int | None = None
     """Env steps (None: the task's default)."""
     entry: str = ""
@@ -43,7 +44,7 @@ class Trial:
 
     @property
     def overrides(self) -> list[str]:
-        """``--set`` strings for ``train_on_task``: the sweep's, then this trial's grid values."""
+        """Override strings for ``train_on_task``: the sweep's, then this trial's grid values."""
         return [*self.sets, *(f"{k}={v}" for k, v in self.setting)]
 
     @property
@@ -79,14 +80,14 @@ def setting_slug(algo: str, setting: tuple[tuple[str, str], ...] | list) -> str:
 
 
 # --------------------------------------------------------------------------- parsing
-def parse_list(text: str, flag: str) -> list[str]:
-    """``a,b`` -> [a, b]; empty items and repeats are refused."""
+def parse_list(text: str, field: str) -> list[str]:
+    """``a,b`` -> [a, b]; empty items and repeats are refused (a CsqlError naming ``field``, the option given)."""
     items = [x.strip() for x in str(text).split(",")]
     if not text or not str(text).strip() or any(not x for x in items):
-        raise CsqlError(f"{flag} {text!r}: expected a comma-separated list with no empty items")
+        raise CsqlError(f"{text!r}: expected a comma-separated list with no empty items", field=field)
     dup = next((x for i, x in enumerate(items) if x in items[:i]), None)
     if dup is not None:
-        raise CsqlError(f"{flag} {text!r}: {dup!r} is given twice")
+        raise CsqlError(f"{text!r}: {dup!r} is given twice", field=field)
     return items
 
 
@@ -96,46 +97,41 @@ def parse_seeds(text: str) -> list[int]:
     from composable_sql.seeding import MAX_SEED
 
     spans: list[tuple[int, int]] = []
-    for item in parse_list(str(text), "--seeds"):
+    for item in parse_list(str(text), "seeds"):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", item)
         if not m:
-            raise CsqlError(f"--seeds {text!r}: {item!r} is not a seed or a range like 0-9")
+            raise CsqlError(f"{text!r}: {item!r} is not a seed or a range like 0-9", field="seeds")
         # a number too long for int() (Python refuses over 4300 digits) is out of range anyway
         lo, hi = (int(d.lstrip("0") or "0") if len(d.lstrip("0")) <= 20 else MAX_SEED + 1
                   for d in (m[1], m[2] if m[2] is not None else m[1]))
         if hi < lo:
-            raise CsqlError(f"--seeds {text!r}: the range {item} ends before it starts (write {hi}-{lo})")
+            raise CsqlError(f"{text!r}: the range {item} ends before it starts (write {hi}-{lo})", field="seeds")
         if hi > MAX_SEED:
-            raise CsqlError(f"--seeds {text!r}: seeds must be between 0 and {MAX_SEED}")
+            raise CsqlError(f"{text!r}: seeds must be between 0 and {MAX_SEED}", field="seeds")
         spans.append((lo, hi))
     total = sum(hi - lo + 1 for lo, hi in spans)
     if total > MAX_SWEEP_SEEDS:
-        raise CsqlError(f"--seeds {text!r}: {total} seeds; at most {MAX_SWEEP_SEEDS} seeds in one sweep")
+        raise CsqlError(f"{text!r}: {total} seeds; at most {MAX_SWEEP_SEEDS} seeds in one sweep", field="seeds")
     seeds: list[int] = []
     seen: set[int] = set()
     for lo, hi in spans:
         for s in range(lo, hi + 1):
             if s in seen:
-                raise CsqlError(f"--seeds {text!r}: seed {s} is given twice")
+                raise CsqlError(f"{text!r}: seed {s} is given twice", field="seeds")
             seen.add(s)
             seeds.append(s)
     return seeds
 
 
-def set_key(item: str) -> str:
-    """The field a ``KEY=VALUE`` item names, as config fields are spelled (``-`` as ``_``)."""
-    return item.split("=", 1)[0].strip().replace("-", "_")
-
-
-def _key(item: str, flag: str) -> tuple[str, str]:
-    key, sep, values = str(item).partition("=")
-    key = key.strip().replace("-", "_")
+def _key(item: str, field: str) -> tuple[str, str]:
+    """(key, values) of a ``grid`` or ``set`` item (``field``: which, for the error)."""
+    key, (_, sep, values) = set_key(str(item)), str(item).partition("=")
     if not sep or not key:
-        raise CsqlError(f"{flag} {item!r}: expected KEY=VALUE" + ("S (V1,V2,...)" if flag == "--grid" else ""))
+        raise CsqlError(f"{item!r}: expected KEY=VALUE" + ("S (V1,V2,...)" if field == "grid" else ""), field=field)
     if not (key.isascii() and key.isidentifier()):  # config fields are; a line break in a message is not one line
-        raise CsqlError(f"{flag} {item!r}: {key!r} is not a config field name (see csql config)")
-    if key in OWN_FLAGS:
-        raise CsqlError(f"{flag} {key}: give it with {OWN_FLAGS[key]}, its own flag")
+        raise CsqlError(f"{item!r}: {key!r} is not a config field name (see csql config)", field=field)
+    if key in OWN_FIELDS:
+        raise CsqlError(f"{key}: give it with `{OWN_FIELDS[key]}`, its own option", field=field)
     return key, values
 
 
@@ -143,31 +139,31 @@ def parse_grid(items: list[str], list_fields: set[str]) -> list[tuple[str, list[
     """``KEY=V1,V2`` -> (KEY, [V1, V2]); for list-valued fields (``list_fields``) ``;`` separates the values."""
     axes: list[tuple[str, list[str]]] = []
     for item in items:
-        key, text = _key(item, "--grid")
+        key, text = _key(item, "grid")
         sep = ";" if key in list_fields else ","
         values = [v.strip() for v in text.split(sep)]
         if not text.strip():
-            raise CsqlError(f"--grid {item!r}: no values (an empty grid axis); write {key}=V1{sep}V2")
+            raise CsqlError(f"{item!r}: no values (an empty grid axis); write {key}=V1{sep}V2", field="grid")
         if any(not v for v in values):
-            raise CsqlError(f"--grid {item!r}: an empty value between {sep!r} separators")
+            raise CsqlError(f"{item!r}: an empty value between {sep!r} separators", field="grid")
         dup = next((v for i, v in enumerate(values) if v in values[:i]), None)
         if dup is not None:
-            raise CsqlError(f"--grid {item!r}: the value {dup!r} is given twice")
+            raise CsqlError(f"{item!r}: the value {dup!r} is given twice", field="grid")
         if key in (k for k, _ in axes):
-            raise CsqlError(f"--grid {key}: this axis is given twice; put all its values in one --grid")
+            raise CsqlError(f"{key}: this axis is given twice; put all its values in one `grid` item", field="grid")
         axes.append((key, values))
     return axes
 
 
 def parse_sets(items: list[str], grid_keys: set[str]) -> list[str]:
-    """``--set key=value`` strings as written (a key may not also be a ``--grid`` axis)."""
+    """``set`` strings (``key=value``) as written (a key may not also be a ``grid`` axis)."""
     seen: set[str] = set()
     for item in items:
-        key, _ = _key(item, "--set")
+        key, _ = _key(item, "set")
         if key in grid_keys:
-            raise CsqlError(f"--set {key}: {key} is also a --grid axis; give it in one of them")
+            raise CsqlError(f"{key}: {key} is also a `grid` axis; give it in one of them", field="set")
         if key in seen:
-            raise CsqlError(f"--set {key}: given twice")
+            raise CsqlError(f"{key}: given twice", field="set")
         seen.add(key)
     return list(items)
 
@@ -189,7 +185,7 @@ def list_fields(algos: list[str]) -> set[str]:
 def expand(tasks: list[str], algos: list[str], seeds: list[int], axes: list[tuple[str, list[str]]],
            sets: list[str], steps: int | None) -> list[Trial]:
     """Every trial, task by task, then algo, then setting, then seed; peers take no grid axes, and of the
-    ``--set`` overrides only the loop's (``eval_every``, ``eval_episodes``: where and how they are evaluated)."""
+    ``set`` overrides only the loop's (``eval_every``, ``eval_episodes``: where and how they are evaluated)."""
     from composable_sql.training.loop import TrainConfig
 
     loop = set(asdict(TrainConfig()))
@@ -202,7 +198,7 @@ def expand(tasks: list[str], algos: list[str], seeds: list[int], axes: list[tupl
                 own = peer_sets if algo in PEER_ALGOS else tuple(sets)
                 trials.append(Trial(task, algo, seed, setting, own, steps))
     if not trials:
-        raise CsqlError("the sweep has no trials (give --task, --seeds and --algo)")
+        raise CsqlError("the sweep has no trials (give `task`, `seeds` and `algo`)")
     return entry_names(trials)
 
 

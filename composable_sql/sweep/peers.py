@@ -28,7 +28,7 @@ PEERS = ("sb3-sac", "sb3-ddpg")
 DDPG_NOISE = 0.1
 """Standard deviation of sb3-ddpg's Gaussian exploration noise, per action dimension."""
 EVAL_SEED = 7919
-"""The training loop's evaluation seed offset (``training.train`` evaluates with ``seed + 7919``)."""
+"""The training loop's evaluation seed offset (``training.loop.train`` evaluates with ``seed + 7919``)."""
 ROW_FIELDS = ("step", "train_wall_s", "success_rate", "mean_return", "collision_rate", "final_distance")
 """What a peer's curve row keeps of an evaluation (the task's extra metrics where it has them)."""
 
@@ -54,11 +54,11 @@ def check_peer(algo: str) -> None:
     if algo not in PEERS:
         raise CsqlError(f"unknown peer {algo!r}; the Stable-Baselines3 peers are {', '.join(PEERS)}")
     if importlib.util.find_spec("stable_baselines3") is None:
-        raise CsqlError(f"--algo {algo} needs Stable-Baselines3: pip install 'composable-sql[bench]'")
+        raise CsqlError(f"{algo} needs Stable-Baselines3: pip install 'composable-sql[bench]'", field="algo")
 
 
 def eval_points(tcfg) -> list[int]:
-    """The steps at which the training loop evaluates (``training.train``): multiples of eval_every and the end."""
+    """The steps at which the training loop evaluates (``training.loop.train``): multiples of eval_every and the end."""
     every, steps = tcfg.eval_every, tcfg.steps
     points = list(range(every, steps + 1, every)) if every else []
     return points if points and points[-1] == steps else [*points, steps]

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import tomllib
 
+from composable_sql.config_fields import set_key
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.sweep.grid import (
     PEER_ALGOS,
@@ -30,13 +31,14 @@ from composable_sql.sweep.grid import (
     parse_list,
     parse_seeds,
     parse_sets,
-    set_key,
 )
 from composable_sql.sweep.store import is_uri
 
 OPTION_KEYS = ("task", "seeds", "algo", "grid", "set", "steps", "out", "registry", "cpus", "threads_per_trial",
                "address", "max_failures", "mujoco_gl", "prefill", "init")
-"""The keys of ``--config FILE.toml`` (the flags' names, ``-`` or ``_``)."""
+"""The keys of ``--config FILE.toml`` (the flags' names, ``-`` or ``_``), the fields of ``SweepOptions``: a CsqlError
+about one names it as its ``field`` (the CLI shows its flag)."""
+OUT_REQUIRED = "DIR is required (the sweep's folder, or a URI Ray's storage accepts)"
 
 
 @dataclass
@@ -110,7 +112,7 @@ class SweepPlan:
 # --------------------------------------------------------------------------- options
 def _text(value, key: str) -> str:
     if isinstance(value, bool) or not isinstance(value, (str, int, float)):
-        raise CsqlError(f"--config: {key} must be a string or a number (got {value!r})")
+        raise CsqlError(f": {key} must be a string or a number (got {value!r})", field="config")
     return str(value)
 
 
@@ -128,25 +130,25 @@ def options_from_toml(path: Path) -> dict:
     try:
         data = tomllib.loads(Path(path).read_text())
     except OSError as e:
-        raise CsqlError(f"--config {path}: cannot read it ({e.strerror or e})") from None
+        raise CsqlError(f"{path}: cannot read it ({e.strerror or e})", field="config") from None
     except tomllib.TOMLDecodeError as e:
-        raise CsqlError(f"--config {path}: not valid TOML ({one_line(e)})") from None
+        raise CsqlError(f"{path}: not valid TOML ({one_line(e)})", field="config") from None
     out: dict = {}
     for raw, value in data.items():
         key = raw.replace("-", "_")
         if key not in OPTION_KEYS:
-            raise CsqlError(f"--config {path}: unknown key {raw!r}; keys are {', '.join(OPTION_KEYS)}")
+            raise CsqlError(f"{path}: unknown key {raw!r}; keys are {', '.join(OPTION_KEYS)}", field="config")
         if key in ("task", "algo", "seeds", "init"):
             out[key] = ",".join(_text(v, key) for v in value) if isinstance(value, list) else _text(value, key)
         elif key in ("grid", "set"):
             out[key] = _table(value, key, path)
         elif key == "prefill":
             if not isinstance(value, bool):
-                raise CsqlError(f"--config {path}: prefill must be true or false (got {value!r})")
+                raise CsqlError(f"{path}: prefill must be true or false (got {value!r})", field="config")
             out[key] = value
         elif key in ("steps", "cpus", "threads_per_trial", "max_failures"):
             if isinstance(value, bool) or not isinstance(value, int):
-                raise CsqlError(f"--config {path}: {raw} must be an integer (got {value!r})")
+                raise CsqlError(f"{path}: {raw} must be an integer (got {value!r})", field="config")
             out[key] = value
         else:
             out[key] = _text(value, key)
@@ -159,7 +161,7 @@ def _table(value, key: str, path: Path) -> list[str]:
     if isinstance(value, list) and all(isinstance(v, str) for v in value):
         return list(value)
     if not isinstance(value, dict):
-        raise CsqlError(f"--config {path}: {key} must be a table (or a list of \"KEY=VALUE\" strings)")
+        raise CsqlError(f"{path}: {key} must be a table (or a list of \"KEY=VALUE\" strings)", field="config")
     items = []
     for k, v in value.items():
         if key == "grid":
@@ -177,7 +179,7 @@ def merge_options(flags: dict, file: dict | None) -> SweepOptions:
     for key in OPTION_KEYS:
         given, in_file = flags.get(key), (file or {}).get(key)
         if given not in (None, []) and in_file is not None:
-            raise CsqlError(f"{key} is given both in --config and as a flag; give it once")
+            raise CsqlError("is given both in `config` and as a flag; give it once", field=key)
         value = given if given not in (None, []) else in_file
         if value is not None:
             merged[key] = value
@@ -190,9 +192,9 @@ def _registry_path(opts: SweepOptions) -> Path:
     if opts.registry:
         return Path(opts.registry).expanduser().absolute()
     if not opts.out or not opts.out.strip():
-        raise CsqlError("--out DIR is required (the sweep's folder, or a URI Ray's storage accepts)")
+        raise CsqlError(OUT_REQUIRED, field="out")
     if is_uri(opts.out):
-        raise CsqlError(f"--out {opts.out} is a URI; give --registry DIR (a folder every node can write to)")
+        raise CsqlError(f"{opts.out} is a URI; give `registry` DIR (a folder every node can write to)", field="out")
     return Path(opts.out.removeprefix("file://")).expanduser().absolute() / "registry"
 
 
@@ -200,14 +202,15 @@ def _check_places(opts: SweepOptions) -> tuple[str, str]:
     from composable_sql.storage.paths import check_registry_root, check_writable
 
     if not opts.out or not opts.out.strip():
-        raise CsqlError("--out DIR is required (the sweep's folder, or a URI Ray's storage accepts)")
+        raise CsqlError(OUT_REQUIRED, field="out")
     if is_uri(opts.out):
         if opts.registry is None:
-            raise CsqlError(f"--out {opts.out} is a URI; give --registry DIR (a folder every node can write to)")
+            raise CsqlError(f"{opts.out} is a URI; give `registry` DIR (a folder every node can write to)",
+                            field="out")
         out = opts.out
     else:
         path = Path(opts.out.removeprefix("file://")).expanduser().absolute()
-        check_writable(path, "--out", folder=True)
+        check_writable(path, "out", folder=True)
         out = str(path)
     reg_path = _registry_path(opts)
     check_registry_root(reg_path, write=True)
@@ -218,23 +221,26 @@ def _check_resources(opts: SweepOptions) -> None:
     from composable_sql.runtime import max_threads
 
     if not 1 <= opts.threads_per_trial <= max_threads():
-        raise CsqlError(f"--threads-per-trial must be between 1 and {max_threads()} (got {opts.threads_per_trial})")
+        raise CsqlError(f"must be between 1 and {max_threads()} (got {opts.threads_per_trial})",
+                        field="threads_per_trial")
     if opts.cpus is not None:
         if opts.cpus < 1:
-            raise CsqlError(f"--cpus must be >= 1 (got {opts.cpus})")
+            raise CsqlError(f"must be >= 1 (got {opts.cpus})", field="cpus")
         if opts.address or os.environ.get("RAY_ADDRESS"):
-            raise CsqlError("--cpus sizes the local Ray; a cluster's CPUs are set where it starts "
-                            "(ray start --num-cpus N)")
+            raise CsqlError("sizes the local Ray; a cluster's CPUs are set where it starts (ray start --num-cpus N)",
+                            field="cpus")
         if opts.cpus < opts.threads_per_trial:
-            raise CsqlError(f"--cpus {opts.cpus} < --threads-per-trial {opts.threads_per_trial}: no trial fits")
+            raise CsqlError(f"{opts.cpus} < `threads_per_trial` {opts.threads_per_trial}: no trial fits",
+                            field="cpus")
     if opts.max_failures < 0:
-        raise CsqlError(f"--max-failures must be >= 0 (got {opts.max_failures})")
+        raise CsqlError(f"must be >= 0 (got {opts.max_failures})", field="max_failures")
     if opts.steps is not None and opts.steps <= 0:
-        raise CsqlError(f"--steps must be a positive number of env steps (got {opts.steps})")
+        raise CsqlError(f"must be a positive number of env steps (got {opts.steps})", field="steps")
 
 
 def _check_fields(algos: list[str], keys: list[tuple[str, str]]) -> None:
-    """Every --grid/--set key is a learner or loop field of each of our algos (the peers take none)."""
+    """Every ``grid``/``set`` key is a learner or loop field of each of our algos (the peers take none); ``keys``:
+    (the option, the key)."""
     from composable_sql.training.algos import get_algo
     from composable_sql.training.loop import TrainConfig
 
@@ -243,9 +249,10 @@ def _check_fields(algos: list[str], keys: list[tuple[str, str]]) -> None:
         if algo in PEER_ALGOS:
             continue
         own = set(asdict(get_algo(algo).config_cls()))
-        for flag, key in keys:
+        for option, key in keys:
             if key not in own | loop:
-                raise CsqlError(f"{flag} {key}: unknown field of algo {algo} (see `csql config --algo {algo}`)")
+                raise CsqlError(f"{key}: unknown field of algo {algo} (see `csql config --algo {algo}`)",
+                                field=option)
 
 
 def check_trial(trial: Trial):
@@ -265,7 +272,7 @@ def check_trial(trial: Trial):
                                                learner_overrides(trial), None, "cpu")
         return spec, algo_obj, cfg, tcfg
     except CsqlError as e:
-        raise CsqlError(f"trial {trial.key}: {e}") from None
+        raise CsqlError(f"trial {trial.key}: {e.referenced()}") from None
 
 
 def check_finetune(trial: Trial, registry: str, loop: dict | None = None):
@@ -278,7 +285,7 @@ def check_finetune(trial: Trial, registry: str, loop: dict | None = None):
         return plan_finetune(trial_init(trial), trial.task, trial.steps, trial.seed, overrides=learner_overrides(trial),
                              train_overrides=loop, device="cpu", registry=registry)
     except CsqlError as e:
-        raise CsqlError(f"trial {trial.key}: {e}") from None
+        raise CsqlError(f"trial {trial.key}: {e.referenced()}") from None
 
 
 def resolve_init(text: str, registry: Path) -> str:
@@ -292,46 +299,46 @@ def resolve_init(text: str, registry: Path) -> str:
     if path.is_dir() or path.is_file():
         return str(path.absolute())
     if path.suffix == ".pt":
-        raise CsqlError(f"--init {text}: no .pt file there")
+        raise CsqlError(f"{text}: no .pt file there", field="init")
     if not is_ref(text):
-        raise CsqlError(f"--init {text}: no policy folder there, and not a registry entry name")
+        raise CsqlError(f"{text}: no policy folder there, and not a registry entry name", field="init")
     name = parse_ref(text)[0]
     reg = Registry(registry)
     if not reg.versions(name):
-        raise CsqlError(f"--init {text}: no policy folder or .pt file there, and no entry {name!r} in the sweep's "
-                        f"registry {registry} (give --registry, the registry that holds it)")
+        raise CsqlError(f"{text}: no policy folder or .pt file there, and no entry {name!r} in the sweep's "
+                        f"registry {registry} (give `registry`, the registry that holds it)", field="init")
     try:
         folder = reg.resolve(text)
     except CsqlError as e:
-        raise CsqlError(f"--init {text}: {e}") from None
+        raise CsqlError(f"{text}: {e.referenced()}", field="init") from None
     return f"{name}@{int(folder.name)}"
 
 
 def _check_inits(opts: SweepOptions, algos: list[str]) -> list[str]:
-    """The resolved ``--init`` values (empty: a training sweep); ``init`` as a --grid or --set key is refused, and so
+    """The resolved ``init`` values (empty: a training sweep); ``init`` as a grid or set key is refused, and so
     are ``hidden`` and ``alpha`` in a fine-tuning sweep."""
     if opts.init is not None and algos != [FINETUNE_ALGO]:
-        raise CsqlError(f"--init fine-tunes with soft Q-learning, as csql finetune does: --algo must be "
-                        f"{FINETUNE_ALGO} (got {','.join(algos)})")
-    for flag, items in (("--grid", opts.grid), ("--set", opts.set)):
+        raise CsqlError(f"fine-tunes with soft Q-learning, as csql finetune does: `algo` must be "
+                        f"{FINETUNE_ALGO} (got {','.join(algos)})", field="init")
+    for option, items in (("grid", opts.grid), ("set", opts.set)):
         for item in items:
             key = set_key(str(item))
             if key == INIT:
-                raise CsqlError(f"{flag} init: give the inits with --init A,B (its own flag; scratch: from fresh "
-                                "networks)")
+                raise CsqlError("init: give the inits with `init` A,B (its own option; scratch: from fresh "
+                                "networks)", field=option)
             if opts.init is not None and key == "hidden":
-                raise CsqlError(f"{flag} hidden: a fine-tuning trial's networks come from its init and cannot be "
-                                "resized")
+                raise CsqlError("hidden: a fine-tuning trial's networks come from its init and cannot be "
+                                "resized", field=option)
             if opts.init is not None and key == "alpha":
-                raise CsqlError(f"{flag} alpha: a fine-tuning trial's alpha starts at its init's and anneals to "
-                                "0.001 over half the run (csql finetune's schedule)")
+                raise CsqlError("alpha: a fine-tuning trial's alpha starts at its init's and anneals to "
+                                "0.001 over half the run (csql finetune's schedule)", field=option)
     if opts.init is None:
         return []
     registry = _registry_path(opts)
-    inits = [resolve_init(x, registry) for x in parse_list(opts.init, "--init")]
+    inits = [resolve_init(x, registry) for x in parse_list(opts.init, "init")]
     dup = next((x for i, x in enumerate(inits) if x in inits[:i]), None)
     if dup is not None:
-        raise CsqlError(f"--init {opts.init}: {dup} is given twice")
+        raise CsqlError(f"{opts.init}: {dup} is given twice", field="init")
     return inits
 
 
@@ -350,8 +357,8 @@ def build_plan(opts: SweepOptions) -> SweepPlan:
     from composable_sql.training.algos import get_algo
 
     _check_resources(opts)
-    tasks = parse_list(opts.task, "--task")
-    algos = parse_list(opts.algo, "--algo")
+    tasks = parse_list(opts.task, "task")
+    algos = parse_list(opts.algo, "algo")
     seeds = parse_seeds(opts.seeds)
     for task in tasks:
         get_task(task)  # an unknown task is named before anything else
@@ -365,7 +372,7 @@ def build_plan(opts: SweepOptions) -> SweepPlan:
     inits = _check_inits(opts, algos)
     axes = parse_grid(opts.grid, list_fields(algos))
     sets = parse_sets(opts.set, {k for k, _ in axes})
-    _check_fields(algos, [*(("--grid", k) for k, _ in axes), *(("--set", set_key(s)) for s in sets)])
+    _check_fields(algos, [*(("grid", k) for k, _ in axes), *(("set", set_key(s)) for s in sets)])
     trials = expand(tasks, algos, seeds, [*([(INIT, inits)] if inits else []), *axes], sets, opts.steps)
     notes = []
     checked: dict[tuple[str, str], object] = {}

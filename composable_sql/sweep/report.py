@@ -41,7 +41,7 @@ def grouped(runs: list[dict]) -> dict[str, dict[str, dict[int, dict]]]:
 
 
 def resolve_baseline(name: str | None, runs: list[dict]) -> str | None:
-    """A setting as ``--baseline`` names it: its label (``sql alpha=0.1``) or its entry-name slug (``sql-alpha0.1``)."""
+    """A setting as ``baseline`` names it: its label (``sql alpha=0.1``) or its entry-name slug (``sql-alpha0.1``)."""
     if name is None:
         return None
     from composable_sql.sweep.grid import setting_slug
@@ -50,7 +50,7 @@ def resolve_baseline(name: str | None, runs: list[dict]) -> str | None:
     for r in runs:
         if name in (r["setting"], setting_slug(r["algo"], list(r.get("grid", {}).items()))):
             return r["setting"]
-    raise CsqlError(f"--baseline {name!r}: no such setting; settings: {', '.join(repr(x) for x in labels)}")
+    raise CsqlError(f"{name!r}: no such setting; settings: {', '.join(repr(x) for x in labels)}", field="baseline")
 
 
 def _values(by_seed: dict[int, dict], metric: str, step: int | None) -> dict[int, float]:

@@ -69,13 +69,13 @@ def check_address(address: str) -> None:
         return
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit() or not host:
-        raise CsqlError(f"--address {address}: expected HOST:PORT (the head's GCS address, e.g. 10.0.0.5:6379), "
-                        "ray://HOST:PORT or auto")
+        raise CsqlError(f"{address}: expected HOST:PORT (the head's GCS address, e.g. 10.0.0.5:6379), "
+                        "ray://HOST:PORT or auto", field="address")
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
     except OSError as e:
-        raise CsqlError(f"--address {address}: no Ray cluster answers there ({e.strerror or e}); start one with "
-                        "`ray start --head` or leave --address out for a local Ray") from None
+        raise CsqlError(f"{address}: no Ray cluster answers there ({e.strerror or e}); start one with "
+                        "`ray start --head` or leave `address` out for a local Ray", field="address") from None
 
 
 def start_local_ray(cpus: int, temp: str) -> None:
@@ -130,15 +130,15 @@ def stored_id(plan: SweepPlan) -> str | None:
         stored = json.loads(text)
         sid = stored["id"]
     except (ValueError, KeyError, TypeError):
-        raise CsqlError(f"{join(plan.out, SWEEP_FILE)} is damaged; give another --out") from None
+        raise CsqlError(f"{join(plan.out, SWEEP_FILE)} is damaged; give another `out`") from None
     from composable_sql.training.loop import first_difference
 
     want = plan.fingerprint()
     diff = first_difference({k: stored.get(k) for k in want}, want)
     if diff is not None:
         old = stored.get("command") or "another command"
-        raise CsqlError(f"--out {plan.out} holds a sweep with other settings ({diff[0]} differs; it was made by: "
-                        f"{old}); rerun that command to resume it, or give another --out")
+        raise CsqlError(f"{plan.out} holds a sweep with other settings ({diff[0]} differs; it was made by: "
+                        f"{old}); rerun that command to resume it, or give another `out`", field="out")
     return sid
 
 

@@ -1,13 +1,13 @@
 """One sweep trial inside Ray Tune: an ordinary training or fine-tuning run, reported and checkpointed as it goes.
 
 The trainable (``run_trial``) sets torch's threads and ``MUJOCO_GL``, then calls ``training.algos.train_on_task``
-exactly as ``csql train`` does (a fine-tuning trial, ``--init REF``: ``finetune.plan_finetune`` and ``run_finetune``
-exactly as ``csql finetune --init REF`` does), with the project's own exact checkpoint file. Its ``progress`` hook
-sees each checkpoint the loop writes (every ``eval_every`` steps unless ``--set checkpoint_every`` says otherwise):
-the evaluation rows the checkpoint holds are sent with ``tune.report``, the last one with the checkpoint as a
-``tune.Checkpoint``, so a trial that dies resumes from there (``tune.get_checkpoint``) and, the loop's resume
-being exact, ends with the same parameters. The trained policy is saved into the registry under the trial's
-own entry name; a trial whose entry this sweep already saved (its driver died just after) is not trained again.
+exactly as ``csql train`` does (a fine-tuning trial, ``--init REF``: ``training.finetune.plan_finetune`` and
+``run_finetune`` exactly as ``csql finetune --init REF`` does), with the project's own exact checkpoint file. Its
+``progress`` hook sees each checkpoint the loop writes (every ``eval_every`` steps unless ``--set checkpoint_every``
+says otherwise): the evaluation rows the checkpoint holds are sent with ``tune.report``, the last one with the
+checkpoint as a ``tune.Checkpoint``, so a trial that dies resumes from there (``tune.get_checkpoint``) and, the loop's
+resume being exact, ends with the same parameters. The trained policy is saved into the registry under the trial's own
+entry name; a trial whose entry this sweep already saved (its driver died just after) is not trained again.
 """
 
 from __future__ import annotations

@@ -14,12 +14,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from composable_sql.config_fields import apply_overrides, validate_config
+from composable_sql.config_fields import apply_overrides, set_key, validate_config, validate_values
 from composable_sql.errors import CsqlError
 from composable_sql.learners.ddpg import DDPGConfig, DDPGLearner
 from composable_sql.learners.soft_dqn import SoftDQNConfig, SoftDQNLearner
 from composable_sql.learners.sql import SoftQLearner, SQLConfig
 from composable_sql.learners.tabular import QLearningConfig, SoftQConfig, TabularLearner
+from composable_sql.seeding import check_seed
 from composable_sql.training.loop import TrainConfig, TrainResult, loop_meta, train
 from composable_sql.training.tabular_loop import train_tabular
 
@@ -83,9 +84,9 @@ def resolve_device(device: str) -> str:
     except RuntimeError:
         raise CsqlError(f"unknown device {device!r}; use cpu or cuda[:N]") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise CsqlError("--device cuda requested but no CUDA device is available to torch")
+        raise CsqlError("cuda requested but no CUDA device is available to torch", field="device")
     if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise CsqlError(f"--device {device}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+        raise CsqlError(f"{device}: torch sees {torch.cuda.device_count()} CUDA device(s)", field="device")
     if dev.type not in ("cpu", "cuda"):
         raise CsqlError(f"unsupported device {device!r}; use cpu or cuda[:N]")
     return str(dev)
@@ -139,20 +140,23 @@ def build_configs(
     train_overrides: dict | None = None,
 ):
     """Learner and loop configs: dataclass defaults < task overrides < user values."""
-    if seed < 0:
-        raise CsqlError(f"--seed must be >= 0 (got {seed})")
+    check_seed(seed)
+    if steps is not None and steps <= 0:  # the arguments first (then the overrides)
+        raise CsqlError(f"must be a positive number of env steps (got {steps})", field="steps")
+    if alpha is not None and not alpha > 0:
+        raise CsqlError(f"must be > 0 (got {alpha})", field="alpha")
     cfg = algo.config_cls()
     fields = {f for f in asdict(cfg)}
-    own_flags = {"steps", "seed"}  # loop fields that ``csql config`` lists but --steps / --seed set
-    loop_fields = set(asdict(TrainConfig())) - own_flags
+    own_args = {"steps", "seed"}  # loop fields that ``csql config`` lists but the steps / seed arguments set
+    loop_fields = set(asdict(TrainConfig())) - own_args
     for o in overrides or []:
-        if (key := o.split("=", 1)[0].strip().replace("-", "_")) in own_flags:
-            raise CsqlError(f"--set {key}: give it as --{key} N, its own flag")
+        if (key := set_key(o)) in own_args:
+            raise CsqlError(f"{key}: give it as `{key}` N, its own flag", field="set")
     task_vals = {k: v for k, v in spec.learner_overrides.items() if k in fields}
     if "alpha" in fields:
         task_vals.setdefault("alpha", spec.default_alpha)
-    # --set key=value goes to the learner's config, or to the loop's for loop fields
-    learner_sets = [o for o in overrides or [] if o.split("=", 1)[0].strip().replace("-", "_") not in loop_fields]
+    # an override key=value goes to the learner's config, or to the loop's for loop fields
+    learner_sets = [o for o in overrides or [] if set_key(o) not in loop_fields]
     loop_sets = [o for o in overrides or [] if o not in learner_sets]
     cfg = apply_overrides(cfg, task_vals, learner_sets, other_fields=loop_fields)
     if alpha is not None:
@@ -161,11 +165,12 @@ def build_configs(
         cfg = replace(cfg, alpha=alpha)
     if "alpha" in fields and not cfg.alpha > 0:
         raise CsqlError(f"alpha must be > 0 (got {cfg.alpha})")
+    validate_values(train_overrides or {})  # the loop values given as arguments, named as such
     tcfg = TrainConfig(steps=spec.default_steps if steps is None else steps, seed=seed)
     tcfg = replace(tcfg, **{**spec.train_overrides, **(train_overrides or {})})
     tcfg = apply_overrides(tcfg, None, loop_sets)
     if tcfg.steps <= 0:
-        raise CsqlError(f"--steps must be a positive number of env steps (got {tcfg.steps})")
+        raise CsqlError(f"must be a positive number of env steps (got {tcfg.steps})", field="steps")
     validate_config(cfg)
     validate_config(tcfg)
     return cfg, tcfg
@@ -210,7 +215,7 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
     extra = {}
     if on_eval is not None:
         if algo_obj.action != "continuous":
-            raise CsqlError(f"an evaluation callback (--record-every) needs a continuous algo, not {algo!r}")
+            raise CsqlError(f"needs a continuous algo, not {algo!r}", field="on_eval")
         extra["on_eval"] = on_eval
     if prefill is not None:
         from composable_sql.training.prefill import check_prefill_run
@@ -234,7 +239,7 @@ def _discrete_sizes(env: gym.Env, spec) -> tuple[int, int]:
 
 def _tabular_train(spec, cfg, tcfg, env_fn, device, progress, checkpoint, resume, meta) -> TrainOutput:
     if checkpoint is not None or resume is not None:
-        raise CsqlError("tabular learners (soft-q, q-learning) take no --checkpoint/--resume; a run takes seconds")
+        raise CsqlError("tabular learners (soft-q, q-learning) take no `checkpoint`/`resume`; a run takes seconds")
     env = env_fn()
     n_states, n_actions = _discrete_sizes(env, spec)
     try:

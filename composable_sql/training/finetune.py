@@ -2,10 +2,10 @@
 
 A pretrained soft Q-function and its sampler (a registry entry, a policy folder or a ``.pt``
 export) become the starting networks of a :class:`composable_sql.learners.sql.SoftQLearner` that then
-trains on the new task with the ordinary replay loop (``algos.train_replay_learner``), while
+trains on the new task with the ordinary replay loop (``training.algos.train_replay_learner``), while
 
 - alpha anneals log-linearly, alpha(t) = exp(log a0 + min(t / K, 1) (log a1 - log a0)) after t
-  gradient steps (``temperature.LogLinearAlpha``, the learner's ``alpha_schedule``), so the TD
+  gradient steps (``maxent.temperature.LogLinearAlpha``, the learner's ``alpha_schedule``), so the TD
   target's soft value, the SVGD step and hence the sampler all follow alpha(t);
 - optionally, xi is drawn from a fixed bank of M noise vectors whose active prefix shrinks
   log-linearly to M_final over the same K steps (:func:`bank_size_schedule`).
@@ -26,11 +26,13 @@ import gymnasium as gym
 import torch
 from torch import Tensor, nn
 
+from composable_sql.config_fields import set_key, validate_values
 from composable_sql.errors import CsqlError
 from composable_sql.learners.sql import SoftQLearner, SQLConfig
 from composable_sql.maxent.temperature import LogLinearAlpha
 from composable_sql.models.energy_policy import EnergyPolicy
 from composable_sql.models.networks import QNetwork
+from composable_sql.seeding import check_seed
 
 DEFAULT_ALPHA_FINAL = 1e-3
 """The paper's final temperature of fine-tuning (alpha annealed to 0.001)."""
@@ -104,20 +106,21 @@ class Schedule:
 
 def validate_schedule(s: Schedule) -> None:
     """One-line errors for impossible schedules."""
-    for name, v in (("--alpha-start", s.alpha_start), ("--alpha-final", s.alpha_final)):
+    for name, v in (("alpha_start", s.alpha_start), ("alpha_final", s.alpha_final)):
         if not (math.isfinite(v) and v > 0):
-            raise CsqlError(f"{name} must be a finite number > 0 (got {v})")
+            raise CsqlError(f"must be a finite number > 0 (got {v})", field=name)
     if s.anneal_steps < 0:
-        raise CsqlError(f"--anneal-steps must be >= 0 (got {s.anneal_steps})")
+        raise CsqlError(f"must be >= 0 (got {s.anneal_steps})", field="anneal_steps")
     if s.noise_samples is None:
         if s.noise_samples_final is not None:
-            raise CsqlError("--noise-samples-final needs --noise-samples")
+            raise CsqlError("needs `noise_samples`", field="noise_samples_final")
         return
     if not 1 <= s.noise_samples <= MAX_NOISE_SAMPLES:
-        raise CsqlError(f"--noise-samples must be between 1 and {MAX_NOISE_SAMPLES} (got {s.noise_samples})")
+        raise CsqlError(f"must be between 1 and {MAX_NOISE_SAMPLES} (got {s.noise_samples})", field="noise_samples")
     final = s.noise_samples_final
     if final is not None and not 1 <= final <= s.noise_samples:
-        raise CsqlError(f"--noise-samples-final must be in [1, --noise-samples={s.noise_samples}] (got {final})")
+        raise CsqlError(f"must be in [1, `noise_samples`={s.noise_samples}] (got {final})",
+                        field="noise_samples_final")
 
 
 # --------------------------------------------------------------------------- composed inits: an exact merge
@@ -158,7 +161,7 @@ def as_energy_policy(policy: nn.Module, card: dict, where: str) -> tuple[EnergyP
     - DDPG (noise_scale 0, the actor is the sampler at xi = 0): critic and actor copied, noise_scale
       set back to 1 so the soft learner's SVGD and acting see xi ~ N(0, I);
     - composed policy: Q_Sigma merged exactly by :func:`merge_weighted_q`, the fitted sampler copied;
-    - a noise bank carried by the init is dropped (xi ~ N(0, I) unless ``--noise-samples``).
+    - a noise bank carried by the init is dropped (xi ~ N(0, I) unless ``noise_samples``).
     """
     from composable_sql.composition.qsum import ComposedPolicy
 
@@ -169,8 +172,8 @@ def as_energy_policy(policy: nn.Module, card: dict, where: str) -> tuple[EnergyP
         )
     notes: list[str] = []
     if isinstance(policy, ComposedPolicy) and policy.correction is not None:
-        raise CsqlError(f"cannot fine-tune {where}: it carries a divergence correction (csql compose --correct), "
-                        "which one merged Q-network cannot hold; compose it again without --correct")
+        raise CsqlError(f"cannot fine-tune {where}: it carries a divergence correction C, "
+                        "which one merged Q-network cannot hold; compose it again without the correction")
     if isinstance(policy, ComposedPolicy):
         q = merge_weighted_q(list(policy.q.parts_q), policy.weights)
         notes.append(f"composed init: Q_Sigma = sum_i w_i Q_i (weights {policy.weights}) merged exactly into one "
@@ -209,7 +212,7 @@ class Init:
 def load_init(ref: str | Path, registry=None, device: str = "cpu") -> Init:
     """Load ``ref`` (policy folder, ``.pt`` export, or registry ``name[@v]``) and convert it for fine-tuning.
 
-    Everything is read through ``registry.load_any`` (hash-checked; ``.pt`` with weights_only=True).
+    Everything is read through ``storage.registry.load_any`` (hash-checked; ``.pt`` with weights_only=True).
     """
     from composable_sql.storage.policy_folder import WEIGHTS_FILE, sha256_file
     from composable_sql.storage.registry import Registry, load_any
@@ -314,9 +317,9 @@ def plan_finetune(
 ) -> FinetunePlan:
     """Load and check the init against the task and build the configs and schedule (no side effects).
 
-    Config: the task's soft-Q defaults < the init's networks and gamma < ``--set`` (gamma may be
+    Config: the task's soft-Q defaults < the init's networks and gamma < ``overrides`` (gamma may be
     set, hidden may not); loop: warmup_steps 0 (the init acts from step 0), learning_starts
-    ``FINETUNE_LEARNING_STARTS``, then ``train_overrides``, then ``--set``.
+    ``FINETUNE_LEARNING_STARTS``, then ``train_overrides``, then ``overrides``.
     """
     from composable_sql.tasks import get_task, make_env
     from composable_sql.training.algos import build_configs, get_algo, resolve_device
@@ -325,21 +328,23 @@ def plan_finetune(
     if spec.action != "continuous":
         raise CsqlError(f"task {task!r} has {spec.action} actions; csql finetune is for continuous tasks")
     device = resolve_device(device)
-    keys = {o.split("=", 1)[0].strip().replace("-", "_") for o in overrides or []}
+    keys = {set_key(o) for o in overrides or []}
     if "hidden" in keys:
-        raise CsqlError("--set hidden: the networks come from the init and cannot be resized when fine-tuning")
+        raise CsqlError("hidden: the networks come from the init and cannot be resized when fine-tuning", field="set")
     if "alpha" in keys:  # fine-tuning owns the alpha schedule
-        raise CsqlError("--set alpha: use --alpha-start / --alpha-final / --anneal-steps when fine-tuning")
+        raise CsqlError("alpha: use `alpha_start` / `alpha_final` / `anneal_steps` when fine-tuning", field="set")
     if steps is not None and steps <= 0:
-        raise CsqlError(f"--steps must be a positive number of env steps (got {steps})")
-    # the numbers first (cheap), then the init: nothing is loaded for a bad --alpha-final
+        raise CsqlError(f"must be a positive number of env steps (got {steps})", field="steps")
+    check_seed(seed)
+    validate_values(train_overrides or {})
+    # the numbers first (cheap), then the init: nothing is loaded for a bad alpha_final
     validate_schedule(Schedule(1.0 if alpha_start is None else alpha_start, alpha_final, anneal_steps or 0,
                                noise_samples, noise_samples_final))
     init = load_init(init_ref, registry, device)
     check_init_fits(init, make_env(task), task)
     a0 = float(init.policy.alpha if alpha_start is None else alpha_start)
     if alpha_start is None and not a0 > 0:
-        raise CsqlError(f"the init {init.ref} has alpha {a0:g}; give --alpha-start (> 0)")
+        raise CsqlError(f"the init {init.ref} has alpha {a0:g}; give `alpha_start` (> 0)")
     loop = {"warmup_steps": 0, "learning_starts": FINETUNE_LEARNING_STARTS, **(train_overrides or {})}
     cfg, tcfg = build_configs(spec, get_algo("sql"), steps, seed, a0 if a0 > 0 else None, overrides, loop)
     cfg = replace(cfg, hidden=tuple(init.policy.hidden), alpha=a0)  # alpha(0); the schedule below anneals it
@@ -362,9 +367,9 @@ def run_finetune(plan: FinetunePlan, progress=None, checkpoint: str | Path | Non
                  resume: str | Path | None = None, on_eval=None):
     """Train with the shared replay loop (same progress, evaluation, curve and checkpoints as ``csql train``).
 
-    Returns ``algos.TrainOutput``; the replay starts empty (a resumed run: the checkpoint's).
+    Returns ``training.algos.TrainOutput``; the replay starts empty (a resumed run: the checkpoint's).
     A checkpoint records the init's weights hash and the schedule, so resuming with another init
-    or schedule is refused (``training._load_checkpoint`` compares the metadata).
+    or schedule is refused (``training.loop._load_checkpoint`` compares the metadata).
     """
     from composable_sql.tasks import make_env
     from composable_sql.training.algos import train_replay_learner

@@ -23,7 +23,7 @@ import torch
 
 from composable_sql.config_fields import check_removed_fields
 from composable_sql.errors import CsqlError, one_line
-from composable_sql.evaluation import rollout, summarize
+from composable_sql.evaluation import rollout, step_success, summarize
 from composable_sql.learners.replay import ReplayBuffer
 from composable_sql.seeding import TRAIN_EPISODES, episode_seed
 from composable_sql.storage.atomic import fsync_folder, is_leftover, temp_suffix
@@ -128,8 +128,10 @@ def train(
     elif prefill is not None:
         replay.add_rows(prefill)
     obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
-    for a in ep_actions:  # re-simulate the interrupted episode to its current state
-        obs, *_ = env.step(a)
+    ep_success = False  # a success at some step so far (evaluation.step_success: the rule evaluation counts by)
+    for a in ep_actions:  # re-simulate the interrupted episode to its current state (and its success so far)
+        obs, _, _, _, info = env.step(a)
+        ep_success = ep_success or step_success(info)
     if not ep_actions and hasattr(learner, "episode_start"):
         learner.episode_start()
 
@@ -149,6 +151,7 @@ def train(
         # 2. store: terminated and truncated kept apart (a time limit is not an end)
         replay.add(obs, action, reward, next_obs, terminated, truncated)
         ep_ret, ep_len = ep_ret + float(reward), ep_len + 1
+        ep_success = ep_success or step_success(info)
         ep_actions.append(np.asarray(action))
         t += 1
         if terminated or truncated:
@@ -156,13 +159,13 @@ def train(
                 "step": t,
                 "return": ep_ret,
                 "length": ep_len,
-                "success": bool(info.get("success", info.get("is_success", False))),
+                "success": ep_success,
             }
             if "goal" in info:
                 row["goal"] = int(info["goal"])
             result.episodes.append(row)
             recent.append(row)
-            episode, ep_ret, ep_len, ep_actions = episode + 1, 0.0, 0, []
+            episode, ep_ret, ep_len, ep_success, ep_actions = episode + 1, 0.0, 0, False, []
             obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
             if hasattr(learner, "episode_start"):
                 learner.episode_start()
@@ -263,7 +266,7 @@ def checkpoint_temp_prefix(path: Path) -> str:
 ADDED_CONFIG_FIELDS = {"reward_center": 0.0}
 """Learner config fields added after checkpoints were first written, with the value an older run behaved as:
 a checkpoint without the field resumes a run that has it at this value (and is refused at any other). Fields
-removed since are ``config_docs.REMOVED_FIELDS``."""
+removed since are ``config_fields.REMOVED_FIELDS``."""
 
 
 def first_difference(a, b, prefix: str = "") -> tuple[str, object, object] | None:

@@ -23,15 +23,15 @@ from composable_sql.storage.spaces import check_spaces
 def check_prefill_run(action: str, algo: str, resume) -> None:
     """A pre-fill needs a continuous (replay) algo and a fresh run: a resumed checkpoint's replay already holds it."""
     if resume is not None:
-        raise CsqlError("--prefill with --resume: the checkpoint's replay already holds what was pre-filled")
+        raise CsqlError("with `resume`: the checkpoint's replay already holds what was pre-filled", field="prefill")
     if action != "continuous":
-        raise CsqlError(f"--prefill needs a continuous algo, not {algo!r}")
+        raise CsqlError(f"needs a continuous algo, not {algo!r}", field="prefill")
 
 
 def check_can_relabel(spec) -> None:
     if spec.relabel is None:
-        raise CsqlError(f"--prefill: task {spec.name!r} cannot relabel stored transitions (its reward is not "
-                        "known as a function of them; the arm family tasks can)")
+        raise CsqlError(f": task {spec.name!r} cannot relabel stored transitions (its reward is not "
+                        "known as a function of them; the arm family tasks can)", field="prefill")
 
 
 def check_same_dynamics(source_task, spec, ref: str) -> None:
@@ -40,16 +40,16 @@ def check_same_dynamics(source_task, spec, ref: str) -> None:
     from composable_sql.tasks import get_task
 
     if not isinstance(source_task, str) or not source_task:
-        raise CsqlError(f"--prefill {ref}: its card names no task, so its transitions cannot be checked")
+        raise CsqlError(f"{ref}: its card names no task, so its transitions cannot be checked", field="prefill")
     if source_task == spec.name:
         return
     try:
         source_dynamics = get_task(source_task).dynamics
     except CsqlError:
-        raise CsqlError(f"--prefill {ref}: its task {source_task!r} is not known here") from None
+        raise CsqlError(f"{ref}: its task {source_task!r} is not known here", field="prefill") from None
     if not spec.dynamics or source_dynamics != spec.dynamics:
-        raise CsqlError(f"--prefill {ref}: its task {source_task!r} does not share {spec.name!r}'s dynamics "
-                        "(only the arm family tasks and their a+b combinations pre-fill each other)")
+        raise CsqlError(f"{ref}: its task {source_task!r} does not share {spec.name!r}'s dynamics "
+                        "(only the arm family tasks and their a+b combinations pre-fill each other)", field="prefill")
 
 
 def relabelled(transitions: dict[str, np.ndarray], spec) -> dict[str, np.ndarray]:
@@ -58,9 +58,10 @@ def relabelled(transitions: dict[str, np.ndarray], spec) -> dict[str, np.ndarray
     obs, act, nxt = (np.asarray(transitions[k], np.float32) for k in ("obs", "act", "next_obs"))
     rew = np.asarray(spec.relabel(obs, act, nxt), np.float32).reshape(-1)
     if rew.shape != (len(obs),):
-        raise CsqlError(f"--prefill: task {spec.name!r} gave {rew.shape[0]} rewards for {len(obs)} transitions")
+        raise CsqlError(f": task {spec.name!r} gave {rew.shape[0]} rewards for {len(obs)} transitions",
+                        field="prefill")
     if not np.isfinite(rew).all():
-        raise CsqlError(f"--prefill: task {spec.name!r} gave non-finite rewards")
+        raise CsqlError(f": task {spec.name!r} gave non-finite rewards", field="prefill")
     term = np.asarray(transitions["terminated"], np.float32).reshape(-1)
     return {"obs": obs, "act": act.reshape(len(obs), -1), "rew": rew, "next_obs": nxt, "terminated": term}
 
@@ -76,14 +77,14 @@ def load_prefill(ref: str, registry, spec, env, replay_size: int) -> tuple[dict,
 
     check_can_relabel(spec)  # before loading anything
     source = load_parent(ref, registry)
-    check_spaces(source.card, env, what=f"--prefill {ref}")
+    check_spaces(source.card, env, what=f"`prefill` {ref}")
     check_same_dynamics(source.card.get("task"), spec, ref)
     if source.transitions is None:
-        raise CsqlError(f"--prefill {ref}: it stores no transitions (train it with --set state_sample=N > 0)")
+        raise CsqlError(f"{ref}: it stores no transitions (train it with state_sample=N > 0)", field="prefill")
     rows = relabelled(source.transitions, spec)
     if len(rows["obs"]) > replay_size:
-        raise CsqlError(f"--prefill {ref}: {len(rows['obs'])} transitions do not fit the replay "
-                        f"(replay_size {replay_size})")
+        raise CsqlError(f"{ref}: {len(rows['obs'])} transitions do not fit the replay "
+                        f"(replay_size {replay_size})", field="prefill")
     record = {"ref": source.ref, "task": source.card.get("task"), "transitions": len(rows["obs"]),
               "env_steps": source.card.get("train_steps"),
               "transitions_sha256": (source.card.get("files") or {}).get(TRANSITIONS_FILE)}
@@ -109,7 +110,7 @@ def packaged_prefill(spec, env, replay_size: int) -> tuple[dict, dict] | None:
     rows = relabelled(data, spec)
     if len(rows["obs"]) > replay_size:
         raise CsqlError(f"the packaged exploration data {name!r} ({len(rows['obs'])} transitions) does not fit the "
-                        f"replay (replay_size {replay_size}); pass --no-prefill or a larger replay_size")
+                        f"replay (replay_size {replay_size}); train without the pre-fill or with a larger replay_size")
     record = {"ref": f"{PACKAGED_PREFIX}{name}", "task": made.get("task"), "transitions": len(rows["obs"]),
               "env_steps": made.get("env_steps"), "seed": made.get("seed"), "transitions_sha256": made.get("sha256")}
     return rows, record

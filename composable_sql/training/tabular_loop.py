@@ -9,7 +9,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-from composable_sql.evaluation import rollout, summarize
+from composable_sql.evaluation import rollout, step_success, summarize
 from composable_sql.learners.tabular import TabularLearner
 from composable_sql.seeding import TRAIN_EPISODES, episode_seed
 from composable_sql.training.loop import TrainConfig, TrainResult
@@ -40,7 +40,7 @@ def train_tabular(
     start = time.perf_counter()
     eval_time, rate_t0, rate_clock = 0.0, 0, start
     recent: deque = deque(maxlen=20)
-    t, episode, ep_ret, ep_len = 0, 0, 0.0, 0
+    t, episode, ep_ret, ep_len, ep_success = 0, 0, 0.0, 0, False
     obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
     stop = False
     while t < cfg.steps and not stop:
@@ -50,13 +50,14 @@ def train_tabular(
         # 2. back up the visited pair (truncation bootstraps; termination does not)
         learner.update(obs, action, float(reward), next_obs, terminated)
         t, ep_ret, ep_len = t + 1, ep_ret + float(reward), ep_len + 1
+        ep_success = ep_success or step_success(info)  # at some step: the rule evaluation counts by
         if terminated or truncated:
-            row = {"step": t, "return": ep_ret, "length": ep_len, "success": bool(info.get("success", False))}
+            row = {"step": t, "return": ep_ret, "length": ep_len, "success": ep_success}
             result.episodes.append(row)
             recent.append(row)
             if on_episode is not None and on_episode(row, env) is False:
                 stop = True
-            episode, ep_ret, ep_len = episode + 1, 0.0, 0
+            episode, ep_ret, ep_len, ep_success = episode + 1, 0.0, 0, False
             obs, _ = env.reset(seed=episode_seed(cfg.seed, TRAIN_EPISODES, episode))
         else:
             obs = next_obs
