@@ -54,7 +54,12 @@ def rollout(
     """Roll a policy out and write a Rerun recording: scene, poses, rewards, actions, Q and V, events."""
     from composable_sql.cli.checks import check_seed
     from composable_sql.cli.common import acting_greedy, check_greedy, check_greedy_flag, load, set_threads
-    from composable_sql.recording.recorder import check_recordable, default_recording_path, record_rollouts
+    from composable_sql.recording.recorder import (
+        check_recordable,
+        check_recording_args,
+        default_recording_path,
+        record_rollouts,
+    )
     from composable_sql.storage.paths import check_writable
     from composable_sql.storage.spaces import check_spaces
     from composable_sql.tasks import get_task, make_env
@@ -62,16 +67,11 @@ def rollout(
     if video:  # before anything imports mujoco, which picks its GL backend on import
         os.environ.setdefault("MUJOCO_GL", "egl")
     set_threads(threads)
-    if episodes < 1:
-        raise CsqlError(f"--episodes must be >= 1 (got {episodes})")
     check_seed(seed)
-    if divergence_every < 0:
+    if divergence_every < 0:  # 0: off here (the library's None)
         raise CsqlError(f"--divergence-every must be >= 0 (got {divergence_every})")
-    if video_every < 1:
-        raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
+    check_recording_args(episodes, video_every, value_samples, divergence_every or None)
     check_greedy_flag(greedy or 0, deterministic)
-    if value_samples < 1:
-        raise CsqlError(f"--value-samples must be >= 1 (got {value_samples})")
     if rrd is not None and rrd.suffix != ".rrd":
         raise CsqlError(f"--rrd must name a .rrd file (got {rrd})")
     if rrd is not None and rrd.is_dir():

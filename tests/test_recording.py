@@ -280,7 +280,7 @@ def test_periodic_recorder_rounds_to_evaluation_points_and_keeps_the_final_one(t
     # first evaluation at or after 70, 140, 210 (-> 80, 160, 240); 240 is also the final one
     assert [t for t, _ in seen] == [80, 160, 240]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mg-step160.rrd", "mg-step240.rrd", "mg-step80.rrd"]
-    with pytest.raises(CsqlError, match="--record-every must be >= 1"):
+    with pytest.raises(CsqlError, match="^record_every must be >= 1"):
         PeriodicRecorder(0, lambda: make_env("multigoal"), tmp_path, "mg", 0)
 
 
@@ -627,7 +627,7 @@ def test_combined_task_without_a_mujoco_scene_records_without_one(tmp_path):
     record_rollouts(policy, lambda: env, 1, 0, path)
     ents = _entities(path)
     assert "/world/eef" in ents and not any(e.startswith(("/world/bodies", "/world/markers")) for e in ents)
-    with pytest.raises(CsqlError, match="--video needs a MuJoCo task"):
+    with pytest.raises(CsqlError, match="^video needs a MuJoCo task"):
         record_rollouts(policy, lambda: env, 1, 0, tmp_path / "v.rrd", video=True)
 
 

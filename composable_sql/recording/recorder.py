@@ -240,6 +240,18 @@ def _blueprint(composed: bool, video: bool):
                                         column_shares=[3, 2]), collapse_panels=True)
 
 
+def check_recording_args(episodes: int, video_every: int, value_samples: int, divergence_every: int | None) -> None:
+    """The numbers of a recording, checked (``record_rollouts`` does; a caller may first, before loading anything)."""
+    if episodes < 1:
+        raise CsqlError(f"must be >= 1 (got {episodes})", field="episodes")
+    if divergence_every is not None and divergence_every < 1:
+        raise CsqlError(f"must be >= 1 (got {divergence_every})", field="divergence_every")
+    if value_samples < 1:
+        raise CsqlError(f"must be >= 1 (got {value_samples})", field="value_samples")
+    if video_every < 1:
+        raise CsqlError(f"must be >= 1 (got {video_every})", field="video_every")
+
+
 def record_rollouts(
     policy,
     env_fn: Callable[[], gym.Env],
@@ -272,14 +284,7 @@ def record_rollouts(
     from composable_sql.recording.mujoco_scene import MujocoScene, entity_name
 
     check_recordable(policy)
-    if episodes < 1:
-        raise CsqlError(f"--episodes must be >= 1 (got {episodes})")
-    if divergence_every is not None and divergence_every < 1:
-        raise CsqlError(f"divergence_every must be >= 1 (got {divergence_every})")
-    if value_samples < 1:
-        raise CsqlError(f"value_samples must be >= 1 (got {value_samples})")
-    if video_every < 1:
-        raise CsqlError(f"--video-every must be >= 1 (got {video_every})")
+    check_recording_args(episodes, video_every, value_samples, divergence_every)
     composed = isinstance(policy, ComposedPolicy)
     if composed:
         n = policy.n_parts
@@ -291,7 +296,7 @@ def record_rollouts(
     base = bare_env(env)
     model_data = base.mujoco_model_data() if hasattr(base, "mujoco_model_data") else None
     if video and model_data is None:
-        raise CsqlError("--video needs a MuJoCo task (this env has no mujoco_model_data())")
+        raise CsqlError("needs a MuJoCo task (this env has no mujoco_model_data())", field="video")
 
     t_record = time.perf_counter()
     renderer = _Renderer(model_data[0]) if video else None  # fails (one line) before any file is made
@@ -549,7 +554,7 @@ class PeriodicRecorder:
         eval_every: int | None = None,
     ):
         if every < 1:
-            raise CsqlError(f"--record-every must be >= 1 env steps (got {every})")
+            raise CsqlError(f"must be >= 1 env steps (got {every})", field="record_every")
         # with the evaluation period known, "due" depends on t alone (a resumed run records where the
         # uninterrupted one would); without it, on the steps seen so far
         self.eval_every = eval_every

@@ -19,7 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from composable_sql.sweep.grid import PEER_ALGOS, Trial, set_key
+from composable_sql.config_fields import set_key
+from composable_sql.sweep.grid import PEER_ALGOS, Trial
 
 CHECKPOINT_FILE = "checkpoint.pt"
 ROW_KEYS = ("step", "wall_s", "train_wall_s", "mean_return", "success_rate")
