@@ -203,7 +203,7 @@ def test_a_card_naming_removed_fields_at_their_defaults_loads_and_acts_as_saved(
     ("soft-dqn", "fourier", 2, "fourier=2"),
 ])
 def test_a_card_naming_a_removed_field_at_another_value_is_refused_in_one_line(tmp_path, algo, field, value, shown):
-    from composable_sql.storage.policy_file import export_pt, policy_from_pt
+    from composable_sql.storage.pt_file import export_pt, policy_from_pt
 
     good = save_policy(tmp_path / "good", make_policy(), _old_card(algo))
     pt = export_pt(good, tmp_path / "p.pt")

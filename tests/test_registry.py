@@ -621,7 +621,7 @@ def test_a_pt_whose_replay_states_do_not_fit_the_policy_is_refused_on_import(reg
     """The shape checks of a folder's payloads apply to a .pt export too (the hash alone does not make it fit)."""
     import hashlib
 
-    from composable_sql.storage.policy_file import safetensors_bytes
+    from composable_sql.storage.pt_file import safetensors_bytes
 
     policy = EnergyPolicy(2, 2, (8,), 1.0, 0.9)
     reg.save("ok", policy, {"kind": "trained", "task": "x"}, states(10, 2))

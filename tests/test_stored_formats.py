@@ -45,7 +45,7 @@ def test_the_stored_registry_verifies(registry):
 
 
 def test_a_pt_export_written_before_the_move_imports_and_acts_as_its_entry():
-    from composable_sql.storage.policy_file import policy_from_pt
+    from composable_sql.storage.pt_file import policy_from_pt
 
     policy, card, *_ = policy_from_pt(HERE / "point-reach-left.pt")
     assert card["task"] == "point-reach-left"

@@ -63,7 +63,7 @@ def load_parent(ref: str, registry, device: str = "cpu") -> Parent:
 
     p = Path(ref).expanduser()
     if p.is_file() and p.suffix == ".pt":  # an export carries its samples too
-        from composable_sql.storage.policy_file import policy_from_pt
+        from composable_sql.storage.pt_file import policy_from_pt
 
         policy, card, states, transitions = policy_from_pt(p)
         return Parent(ref, policy.to(device), card, _rows_or_none(states), _rows_or_none(transitions))

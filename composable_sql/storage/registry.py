@@ -457,7 +457,7 @@ class Registry:
     # ---- single-file exchange
     def export(self, ref: str, file: str | Path, overwrite: bool = False) -> Path:
         """Write ``ref`` as one ``.pt`` file of plain tensors and strings (see ``policy_pt``)."""
-        from composable_sql.storage.policy_file import export_pt
+        from composable_sql.storage.pt_file import export_pt
 
         return export_pt(self.resolve(ref), file, overwrite=overwrite)
 
@@ -468,7 +468,7 @@ class Registry:
         (keys, types, card, weight hashes, weights against the card) before anything is
         written; a refusal leaves the registry untouched.
         """
-        from composable_sql.storage.policy_file import import_card, policy_from_pt
+        from composable_sql.storage.pt_file import import_card, policy_from_pt
 
         policy, card, states, transitions = policy_from_pt(file)
         target = validate_name(name) if name else (card.get("name") or entry_name_for_task(str(card.get("task", ""))))
@@ -484,7 +484,7 @@ def load_any(
     with ``weights_only=True``); anything else is looked up as ``name`` or ``name@v`` in
     ``registry`` (a Registry, a root, or None for the default root).
     """
-    from composable_sql.storage.policy_file import policy_from_pt
+    from composable_sql.storage.pt_file import policy_from_pt
 
     text = str(ref_or_file)
     p = Path(text).expanduser()
