@@ -1,4 +1,8 @@
-"""The ``csql`` command line (Typer app in ``main``; commands grouped by module)."""
+"""The ``csql`` command line (Typer app in ``main``; commands grouped by module).
+
+Every command imports the library inside its function, when it runs: ``csql --help``, a typo'd command and a bad
+flag answer without loading torch or a simulator. That is the one reason for the function-level imports in ``cli/``.
+"""
 
 from pathlib import Path
 from typing import Annotated

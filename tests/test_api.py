@@ -47,3 +47,12 @@ def test_the_readme_names_are_enough_for_the_main_job():
                          out.replay_transitions)
         policy, card = load_any(entry.ref, reg)
         assert card["task"] == "multigoal" and type(policy) is type(out.policy)
+
+
+def test_csql_help_loads_neither_torch_nor_a_simulator():
+    """The CLI's commands import the library when they run (cli/__init__.py), so the help answers without it."""
+    code = ("import sys; sys.argv = ['csql', '--help']\nimport composable_sql.cli.main as m\ntry:\n    m.main()\n"
+            "except SystemExit:\n    pass\n"
+            "print(sorted(x for x in ('torch', 'mujoco', 'robosuite', 'metaworld', 'ray') if x in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
