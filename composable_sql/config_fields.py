@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 import typing
 
@@ -130,8 +131,6 @@ UNIT_INTERVAL = ("target_tau", "tau")  # (0, 1]
 
 def _violation(key: str, value) -> str | None:
     """What a learner or loop field's value must be, where ``value`` is not that; None where it is fine."""
-    import math
-
     if isinstance(value, float) and not math.isfinite(value):
         return "finite"
     rules = {

@@ -29,12 +29,12 @@ def _paths(name: str) -> tuple[Path, Path]:
 
 def write_exploration_data(name: str, transitions: dict[str, np.ndarray], record: dict) -> Path:
     """Write dataset ``name`` (the transitions and their record, with the file's sha256); returns the tensor file."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save_file  # deferred: safetensors loads torch (this module is imported without it)
 
     from composable_sql.storage.policy_folder import (  # torch: imported when data are written
         TRANSITION_KEYS,
         sha256_file,
-    )
+    )  # deferred: loads torch; this module imports without it
 
     tensors, meta = _paths(name)
     DATA.mkdir(parents=True, exist_ok=True)
@@ -46,8 +46,8 @@ def write_exploration_data(name: str, transitions: dict[str, np.ndarray], record
 
 def load_exploration_data(name: str) -> tuple[dict[str, np.ndarray], dict]:
     """(transitions, record) of packaged dataset ``name``; a missing or altered file is a CsqlError."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
+    from safetensors import SafetensorError  # deferred: safetensors loads torch (this module is imported without it)
+    from safetensors.numpy import load_file  # deferred: safetensors loads torch (this module is imported without it)
 
     from composable_sql.storage.policy_folder import TRANSITION_KEYS, sha256_file  # torch: imported when data are read
 

@@ -71,6 +71,7 @@ class SwimmerFinishEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, finish_x: float = FINISH_X, finish_bonus: float = FINISH_BONUS, ctrl_cost_weight: float = 1e-4):
+        # deferred: gymnasium's MuJoCo envs, only when one is made
         from gymnasium.envs.mujoco.swimmer_v5 import SwimmerEnv
 
         self._env = SwimmerEnv(ctrl_cost_weight=ctrl_cost_weight)
@@ -85,7 +86,7 @@ class SwimmerFinishEnv(gym.Env):
 
     def com_x(self) -> float:
         """x of the centre of mass, sum_i m_i x_i / sum_i m_i, from the current qpos (kinematics recomputed)."""
-        import mujoco
+        import mujoco  # deferred: MuJoCo, only when a scene is drawn
 
         model, data = self._env.model, self._env.data
         mujoco.mj_kinematics(model, data)  # after mj_step, xipos still holds the pre-integration pose
@@ -179,8 +180,8 @@ def maze_layout(rows: tuple[str, ...], cell: float = CELL) -> tuple[np.ndarray, 
 @lru_cache(maxsize=1)
 def _walled_ant_class():
     """AntEnv whose model gets box walls through mujoco.MjSpec (defined lazily: imports mujoco)."""
-    import mujoco
-    from gymnasium.envs.mujoco.ant_v5 import AntEnv
+    import mujoco  # deferred: MuJoCo, only when a scene is drawn
+    from gymnasium.envs.mujoco.ant_v5 import AntEnv  # deferred: gymnasium's MuJoCo envs, only when one is made
 
     class WalledAntEnv(AntEnv):
         def __init__(self, walls: np.ndarray, cell: float, **kwargs):
@@ -212,7 +213,7 @@ class AntTaskEnv(gym.Env):
         kw = dict(exclude_current_positions_from_observation=False, include_cfrc_ext_in_observation=False)
         self.maze = maze
         if maze is None:
-            from gymnasium.envs.mujoco.ant_v5 import AntEnv
+            from gymnasium.envs.mujoco.ant_v5 import AntEnv  # deferred: gymnasium's MuJoCo envs, only when one is made
 
             self._env = AntEnv(**kw)
             self.walls, self.goal = np.zeros((0, 2)), None

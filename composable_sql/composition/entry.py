@@ -16,15 +16,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from composable_sql.composition.bounds import bound_report
 from composable_sql.composition.qsum import (
     ComposedPolicy,
     ComposedTabularPolicy,
+    add_correction,
     check_compatible,
     compose,
     fit_composed_sampler,
     resolve_weights,
 )
 from composable_sql.errors import CsqlError
+from composable_sql.evaluation import rollout, summarize
 from composable_sql.maxent.divergence import (
     composition_gap,
     divergence_fixed_point,
@@ -33,6 +36,9 @@ from composable_sql.maxent.divergence import (
     policy_divergence_fixed_point,
 )
 from composable_sql.storage.policy_folder import WEIGHTS_FILE, load_replay_states, load_replay_transitions
+from composable_sql.storage.pt_file import policy_from_pt
+from composable_sql.storage.registry import load_any
+from composable_sql.tasks import get_task, make_env
 
 
 @dataclass
@@ -59,11 +65,8 @@ class ComposeResult:
 
 def load_parent(ref: str, registry, device: str = "cpu") -> Parent:
     """Load ``ref`` (policy folder, ``.pt`` export or registry ``name[@v]``) with its stored samples."""
-    from composable_sql.storage.registry import load_any
-
     p = Path(ref).expanduser()
     if p.is_file() and p.suffix == ".pt":  # an export carries its samples too
-        from composable_sql.storage.pt_file import policy_from_pt
 
         policy, card, states, transitions = policy_from_pt(p)
         return Parent(ref, policy.to(device), card, _rows_or_none(states), _rows_or_none(transitions))
@@ -111,8 +114,6 @@ def leaf_tasks(cards: list[dict], weights: list[float]) -> list[tuple[str, float
 
 def combined_task_name(tasks: list[str] | None) -> str | None:
     """``a+b`` from the composition's leaf tasks if that combined task resolves, else None."""
-    from composable_sql.tasks import get_task
-
     if not tasks:
         return None
     name = "+".join(tasks)
@@ -125,8 +126,6 @@ def combined_task_name(tasks: list[str] | None) -> str | None:
 
 def start_states(task: str, n: int = 32, seed: int = 0) -> np.ndarray:
     """[n, S] reset observations of ``task`` (seeds seed..seed+n-1)."""
-    from composable_sql.tasks import make_env
-
     env = make_env(task)
     return np.stack([np.asarray(env.reset(seed=seed + i)[0], np.float32).reshape(-1) for i in range(n)])
 
@@ -284,8 +283,6 @@ def _check_transitions(parents: list[Parent]) -> None:
 
 def _correct(policy: ComposedPolicy, parents: list[Parent], seed: int, iterations: int) -> dict:
     """Fit and attach the divergence correction on the union of the parents' transitions; its card record."""
-    from composable_sql.composition.qsum import add_correction
-
     _check_transitions(parents)
     diag = add_correction(policy, _union_transitions(parents), seed=seed, iterations=iterations)
     return {**diag, "method": "divergence correction (composable_sql.composition.correction): energy Q_Sigma - C, "
@@ -301,8 +298,6 @@ def continuous_bound_report(
     iterations: int = 30,
 ) -> dict:
     """:func:`composable_sql.composition.bounds.bound_report` on the parents' transitions (if they stored any)."""
-    from composable_sql.composition.bounds import bound_report
-
     if all(p.transitions is None for p in parents):
         return {"units": "reward units", "available": False,
                 "reason": "the parents store no transition sample (train them with csql train to get one)"}
@@ -360,7 +355,6 @@ def _exact_model(task: str | None, alpha: float):
     """(P [S, A, S], start cell) of the task's first constituent if it has ``mdp()``, else None."""
     if not task:
         return None
-    from composable_sql.tasks import make_env
 
     env = make_env(task).unwrapped
     base = env.envs[0] if hasattr(env, "envs") else env
@@ -377,9 +371,6 @@ def evaluate_on(policy, task: str, episodes: int, seed: int, weights=None, greed
     weights: the composition's weights, so a combined task ``a+b`` is evaluated on the reward
     that was composed, sum_i w_i r_i (the task's own default is the mean); greedy: best of N by energy (0: sampled).
     """
-    from composable_sql.evaluation import rollout, summarize
-    from composable_sql.tasks import get_task, make_env
-
     spec = get_task(task)
     env = make_env(task, weights=list(weights)) if weights is not None and "+" in task else make_env(task)
     m = summarize(rollout(policy, env, episodes, seed, greedy=greedy), spec.metrics)

@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from composable_sql.errors import CsqlError
+from composable_sql.evaluation import rollout, summarize
 from composable_sql.figures.multigoal import save_figure
+from composable_sql.tasks.maze import MOVES, MazeEnv
 
 ARROWS = ("↑", "→", "↓", "←", "↗", "↘", "↙", "↖")  # the most probable move, in move order
 
@@ -30,12 +32,11 @@ def plot_maze_values(env, v: np.ndarray, pi: np.ndarray, output: str | Path, tit
     v: [S] reward units; pi: [S, A] (rows sum to 1). Each arrow points along its move,
     with length proportional to its probability (moves below 2% are not drawn).
     """
-    import matplotlib
+    import matplotlib  # deferred: matplotlib, only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib, only when plotting
 
-    from composable_sql.tasks.maze import MOVES
 
     base = env.unwrapped
     h, w = base.height, base.width
@@ -66,10 +67,8 @@ def plot_maze_values(env, v: np.ndarray, pi: np.ndarray, output: str | Path, tit
 
 def plot_discrete(policy, env, output: str | Path, episodes: int = 100, seed: int = 0) -> Path:
     """``csql plot`` for a maze: V and pi of the policy, titled with its rollout success rate."""
-    import torch
+    import torch  # deferred: torch (this module is imported without it)
 
-    from composable_sql.evaluation import rollout, summarize
-    from composable_sql.tasks.maze import MazeEnv
 
     if not isinstance(env.unwrapped, MazeEnv):
         raise CsqlError("the discrete plot draws mazes only")

@@ -70,7 +70,7 @@ def entity_name(name: str, fallback: str) -> str:
 
 def _names(model, kind: str, count: int) -> list[str]:
     """Unique entity names for all bodies or geoms (``kind``: 'body' | 'geom')."""
-    import mujoco
+    import mujoco  # deferred: MuJoCo, only when a scene is drawn
 
     obj = mujoco.mjtObj.mjOBJ_BODY if kind == "body" else mujoco.mjtObj.mjOBJ_GEOM
     out, seen = [], set()
@@ -143,7 +143,7 @@ def scene_geoms(model) -> list[SceneGeom]:
 
 def geom_archetype(geom: SceneGeom):
     """The Rerun archetype drawing ``geom`` in its own frame (module docstring for each shape)."""
-    import rerun as rr
+    import rerun as rr  # deferred: rerun-sdk, only when recording
 
     s, color = geom.size, [geom.rgba]
     if geom.kind == GEOM_BOX:
@@ -189,7 +189,7 @@ class MujocoScene:
 
     def log_static(self, rec) -> None:
         """Each drawn geom once (static), under its body entity with its local pose."""
-        import rerun as rr
+        import rerun as rr  # deferred: rerun-sdk, only when recording
 
         for g in self.geoms:
             path = f"{self.body_path(g.body)}/{g.name}"
@@ -202,7 +202,7 @@ class MujocoScene:
 
     def send_poses(self, rec, indexes: list, positions: np.ndarray, quats_xyzw: np.ndarray) -> None:
         """One ``send_columns`` call per body for a whole episode: positions [T, n, 3], quats [T, n, 4]."""
-        import rerun as rr
+        import rerun as rr  # deferred: rerun-sdk, only when recording
 
         for k, body in enumerate(self.bodies):
             rec.send_columns(

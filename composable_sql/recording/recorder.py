@@ -33,9 +33,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from composable_sql.composition.bounds import composition_steps_importance
+from composable_sql.composition.qsum import ComposedPolicy
 from composable_sql.errors import CsqlError
 from composable_sql.evaluation import rollout, step_success
-from composable_sql.recording.mujoco_scene import BACKDROP
+from composable_sql.models.energy_policy import EnergyPolicy
+from composable_sql.recording.mujoco_scene import BACKDROP, MujocoScene, entity_name, z_to_axis_xyzw
 
 VALUE_SAMPLES = 64
 """Default uniform actions per state for the recorded soft value V(s) (importance sampling, docs/design.md;
@@ -114,8 +117,6 @@ def bare_env(env: gym.Env):
 
 def check_recordable(policy) -> None:
     """Refuse anything but a continuous energy-based policy (one line, naming the type)."""
-    from composable_sql.models.energy_policy import EnergyPolicy
-
     if not isinstance(policy, EnergyPolicy):
         raise CsqlError(
             "recording needs a continuous energy-based policy (EnergyPolicy / ComposedPolicy); "
@@ -137,8 +138,6 @@ def value_series(
     as (rows, values): the per-state terms g(s) = sum_i w_i V_i - V_Sigma and alpha D(s) = sum_i V_i - n V_mean of
     ``composition.bounds.composition_steps_importance`` (reward units), every ``divergence_every`` rows.
     """
-    from composable_sql.composition.qsum import ComposedPolicy
-
     dev = policy.device
     o = torch.as_tensor(np.asarray(obs, np.float32), device=dev).reshape(len(obs), policy.obs_dim)
     a = torch.as_tensor(np.asarray(actions, np.float32), device=dev).reshape(len(obs), policy.act_dim)
@@ -147,8 +146,6 @@ def value_series(
         "soft_v": policy.soft_value(o, value_samples, generator).cpu().numpy(),
     }
     if isinstance(policy, ComposedPolicy):
-        from composable_sql.composition.bounds import composition_steps_importance
-
         out["q_parts"] = policy.q_parts(o, a[:, None, :])[:, :, 0].cpu().numpy()  # [n, T, 1] -> [n, T]
         rows = np.arange(0, len(obs), divergence_every)
         gap, spread = composition_steps_importance(
@@ -160,8 +157,6 @@ def value_series(
 
 def default_recording_path(policy_name: str, task: str, seed: int, root: Path | str = "recordings") -> Path:
     """``recordings/<name>-<task>-seed<S>.rrd`` with path separators and odd characters made safe."""
-    from composable_sql.recording.mujoco_scene import entity_name
-
     name = entity_name(Path(str(policy_name).rstrip("/")).name.removesuffix(".pt").replace("@", "-v"), "policy")
     return Path(root) / f"{name}-{entity_name(task.replace('/', '-'), 'task')}-seed{seed}.rrd"
 
@@ -179,12 +174,10 @@ class _Renderer:
     """Camera frames of the MuJoCo scene (``MUJOCO_GL=egl`` headless); a one-line error if unavailable."""
 
     def __init__(self, model, size: tuple[int, int] = VIDEO_SIZE):
-        import os
-
         # MuJoCo picks its GL backend when it is first imported: this only helps if it was not yet
         os.environ.setdefault("MUJOCO_GL", "egl")
         try:
-            import mujoco
+            import mujoco  # deferred: MuJoCo, only when a scene is drawn
 
             h = min(size[0], int(model.vis.global_.offheight))
             w = min(size[1], int(model.vis.global_.offwidth))
@@ -217,7 +210,7 @@ def _blueprint(composed: bool, video: bool):
     the path so far: a visible range on the ``step`` timeline up to the time cursor, each episode in its
     colour (the current episode's whole path is the line strip ``world/eef_path``).
     """
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # deferred: rerun-sdk, only when recording
 
     # the cursor itself as a plain int: TimeRangeBoundary.cursor_relative(seq=0) makes a TimeInt, whose
     # __array__ passes copy= to np.asarray, which numpy < 2 refuses (a RerunWarning, the range dropped)
@@ -278,10 +271,8 @@ def record_rollouts(
     ``divergence_every`` steps (None: every ceil(T / DIVERGENCE_POINTS) steps of a T-step episode).
     ``greedy=N`` acts best-of-N by Q (``EnergyPolicy.act``), as ``evaluation.rollout`` does.
     """
-    import rerun as rr
+    import rerun as rr  # deferred: rerun-sdk, only when recording
 
-    from composable_sql.composition.qsum import ComposedPolicy
-    from composable_sql.recording.mujoco_scene import MujocoScene, entity_name
 
     check_recordable(policy)
     check_recording_args(episodes, video_every, value_samples, divergence_every)
@@ -421,7 +412,7 @@ class _RecordingHooks:
 def _send_episode(rec, buf: EpisodeBuffer, episode: int, step0: int, policy, gen, scene, divergence_every: int,
                   value_samples: int, part_paths: list[str]) -> None:
     """Send one buffered episode: one ``send_columns`` per entity, the path once, the events."""
-    import rerun as rr
+    import rerun as rr  # deferred: rerun-sdk, only when recording
 
     T = len(buf)
     steps = np.arange(step0, step0 + T)
@@ -478,7 +469,7 @@ def _send_episode(rec, buf: EpisodeBuffer, episode: int, step0: int, policy, gen
 
 def _image(frame: np.ndarray):
     """A camera frame as a JPEG (``EncodedImage``, ~15x smaller) when Pillow is there, else raw RGB."""
-    import rerun as rr
+    import rerun as rr  # deferred: rerun-sdk, only when recording
 
     try:
         import PIL  # noqa: F401 - rerun's compress() needs it
@@ -495,9 +486,8 @@ def _log_marker(rec, entity: str, m: dict, default_rgba: tuple[float, ...] = MAR
     Optional "rgba" in [0, 1] (default ``default_rgba``). Anything else is skipped (a recording never fails on
     a marker).
     """
-    import rerun as rr
+    import rerun as rr  # deferred: rerun-sdk, only when recording
 
-    from composable_sql.recording.mujoco_scene import z_to_axis_xyzw
 
     if not isinstance(m, dict) or "pos" not in m:
         return
@@ -522,8 +512,6 @@ def _log_marker(rec, entity: str, m: dict, default_rgba: tuple[float, ...] = MAR
 
 def _safe(name: str) -> str:
     """An entity path from a label: each '/'-separated part made safe (``task/term`` stays two levels)."""
-    from composable_sql.recording.mujoco_scene import entity_name
-
     return "/".join(entity_name(part, "term") for part in name.split("/") if part) or "term"
 
 
@@ -568,8 +556,6 @@ class PeriodicRecorder:
 
     def _free_prefix(self) -> str:
         """``<name>``, or ``<name>-run<k>`` (smallest k >= 2) when ``out_dir`` has recordings of that prefix."""
-        from composable_sql.recording.mujoco_scene import entity_name
-
         base = entity_name(self.name, "run")
         prefix, k = base, 1
         while self.out_dir.is_dir() and any(self.out_dir.glob(f"{prefix}-step*.rrd")):

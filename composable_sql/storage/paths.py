@@ -14,6 +14,7 @@ from composable_sql.errors import CsqlError
 def check_registry_root(registry: Path | None, write: bool = False):
     """The Registry of ``registry`` (else $CSQL_REGISTRY, else the default store), refused now if it
     is a file, or (``write``) if a new entry could not be written there."""
+    # deferred: loads torch; this module imports without it
     from composable_sql.storage.registry import ENV_VAR, Registry
 
     reg = Registry(registry)
@@ -31,6 +32,7 @@ def check_new_file(path: Path, name: str, overwrite: bool) -> None:
     if path.is_dir():
         raise CsqlError(f"{path} is a folder; give a file name", field=name)
     if path.exists() and not overwrite:
+        # deferred: loads torch; this module imports without it
         from composable_sql.storage.policy_folder import already_exists
 
         raise already_exists(path, name)
@@ -46,6 +48,7 @@ def check_writable(path: Path, name: str, folder: bool = False) -> None:
     ``folder``: ``path`` itself is a folder to create or fill (a registry root, a policy folder).
     """
     path = Path(path)  # as the writers will open it (they do not expand ~)
+    # deferred: loads torch; this module imports without it
     from composable_sql.storage.policy_folder import check_not_inside_stored
 
     check_not_inside_stored(path, name)

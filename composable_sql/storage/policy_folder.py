@@ -10,6 +10,7 @@ Writes are atomic: a temp folder renamed into place.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import math
 import os
@@ -64,8 +65,6 @@ def register_policy_class(name: str, builder: Callable[[dict], torch.nn.Module])
 def policy_builder(name: str) -> Callable[[dict], torch.nn.Module] | None:
     """The builder of the policy class ``name`` (importing its module if it is a composed one); None: unknown."""
     if name not in POLICY_CLASSES and name in POLICY_MODULES:
-        import importlib  # the composed classes live a layer above: imported by name, when a card names one
-
         importlib.import_module(POLICY_MODULES[name])
     return POLICY_CLASSES.get(name)
 

@@ -37,6 +37,7 @@ from composable_sql.storage.policy_folder import (
     TRANSITIONS_FILE,
     WEIGHTS_FILE,
     already_exists,
+    check_card_fits_policy,
     check_replay_arrays,
     policy_builder,
     verify_policy,
@@ -159,7 +160,6 @@ def build_policy(card: dict, weights: dict[str, torch.Tensor], where: str | Path
         policy.load_state_dict(weights, strict=True)
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise CsqlError(f"{where}: weights do not match the card ({str(e).splitlines()[0]})") from None
-    from composable_sql.storage.policy_folder import check_card_fits_policy
 
     check_card_fits_policy(card, policy, where)
     return policy.eval()

@@ -34,10 +34,12 @@ import torch
 from filelock import FileLock, Timeout
 from safetensors import SafetensorError
 
+import composable_sql.policies as pkg
 from composable_sql.errors import CsqlError, one_line
 from composable_sql.seeding import random_rows
 from composable_sql.storage.atomic import fsync_folder, is_leftover, temp_suffix
 from composable_sql.storage.policy_folder import CARD_FILE, load_policy, read_card, save_policy
+from composable_sql.storage.pt_file import export_pt, import_card, policy_from_pt
 
 REGISTRY_SCHEMA = 1
 ENV_VAR = "CSQL_REGISTRY"
@@ -134,8 +136,6 @@ def default_root() -> Path:
     is the store; otherwise ``$XDG_DATA_HOME/csql/policies`` (default
     ``~/.local/share/csql/policies``).
     """
-    import composable_sql.policies as pkg
-
     folder = Path(pkg.__file__).resolve().parent
     if (folder.parent / "pyproject.toml").is_file() and os.access(folder, os.W_OK):
         return folder
@@ -457,8 +457,6 @@ class Registry:
     # ---- single-file exchange
     def export(self, ref: str, file: str | Path, overwrite: bool = False) -> Path:
         """Write ``ref`` as one ``.pt`` file of plain tensors and strings (see ``policy_pt``)."""
-        from composable_sql.storage.pt_file import export_pt
-
         return export_pt(self.resolve(ref), file, overwrite=overwrite)
 
     def import_(self, file: str | Path, name: str | None = None) -> Entry:
@@ -468,8 +466,6 @@ class Registry:
         (keys, types, card, weight hashes, weights against the card) before anything is
         written; a refusal leaves the registry untouched.
         """
-        from composable_sql.storage.pt_file import import_card, policy_from_pt
-
         policy, card, states, transitions = policy_from_pt(file)
         target = validate_name(name) if name else (card.get("name") or entry_name_for_task(str(card.get("task", ""))))
         return self.save(validate_name(target), policy, import_card(card, Path(file)), states, transitions)
@@ -484,8 +480,6 @@ def load_any(
     with ``weights_only=True``); anything else is looked up as ``name`` or ``name@v`` in
     ``registry`` (a Registry, a root, or None for the default root).
     """
-    from composable_sql.storage.pt_file import policy_from_pt
-
     text = str(ref_or_file)
     p = Path(text).expanduser()
     if p.is_dir():

@@ -12,7 +12,7 @@ import hashlib
 import itertools
 import re
 import typing
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 from composable_sql.config_fields import set_key
 from composable_sql.errors import CsqlError
@@ -94,7 +94,7 @@ def parse_list(text: str, field: str) -> list[str]:
 def parse_seeds(text: str) -> list[int]:
     """``0-9`` (inclusive), ``0,3,5`` or both (``0-4,10``); a range that ends before it starts is refused, and so are
     more than ``MAX_SWEEP_SEEDS`` seeds (counted before a range is expanded)."""
-    from composable_sql.seeding import MAX_SEED
+    from composable_sql.seeding import MAX_SEED  # deferred: loads torch; this module imports without it
 
     spans: list[tuple[int, int]] = []
     for item in parse_list(str(text), "seeds"):
@@ -170,7 +170,7 @@ def parse_sets(items: list[str], grid_keys: set[str]) -> list[str]:
 
 def list_fields(algos: list[str]) -> set[str]:
     """Config fields with tuple values (``hidden``) among our algos' configs: ``;`` separates their grid values."""
-    from composable_sql.training.algos import get_algo
+    from composable_sql.training.algos import get_algo  # deferred: loads torch; this module imports without it
 
     out: set[str] = set()
     for algo in algos:
@@ -186,7 +186,7 @@ def expand(tasks: list[str], algos: list[str], seeds: list[int], axes: list[tupl
            sets: list[str], steps: int | None) -> list[Trial]:
     """Every trial, task by task, then algo, then setting, then seed; peers take no grid axes, and of the
     ``set`` overrides only the loop's (``eval_every``, ``eval_episodes``: where and how they are evaluated)."""
-    from composable_sql.training.loop import TrainConfig
+    from composable_sql.training.loop import TrainConfig  # deferred: loads torch; this module imports without it
 
     loop = set(asdict(TrainConfig()))
     peer_sets = tuple(s for s in sets if set_key(s) in loop)
@@ -205,8 +205,7 @@ def expand(tasks: list[str], algos: list[str], seeds: list[int], axes: list[tupl
 def entry_names(trials: list[Trial]) -> list[Trial]:
     """Each trial with its registry entry name ``<task>-<setting-slug>-s<seed>``; a slug that two settings share
     (or one too long for an entry name) gets a short hash of the setting, so no two trials share a name."""
-    from dataclasses import replace
-
+    # deferred: loads torch; this module imports without it
     from composable_sql.storage.registry import MAX_NAME_LEN, entry_name_for_task, validate_name
 
     slugs: dict[str, set[str]] = {}

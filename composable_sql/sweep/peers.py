@@ -21,7 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+import composable_sql
 from composable_sql.errors import CsqlError
+from composable_sql.tasks import get_task, make_env
 
 PEERS = ("sb3-sac", "sb3-ddpg")
 """The Stable-Baselines3 peers ``--algo`` takes."""
@@ -34,8 +38,6 @@ ROW_FIELDS = ("step", "train_wall_s", "success_rate", "mean_return", "collision_
 
 
 def _source_root() -> Path:
-    import composable_sql
-
     return Path(composable_sql.__file__).resolve().parent.parent
 
 
@@ -68,7 +70,7 @@ class SB3Policy:
     """What ``composable_sql.evaluation.rollout`` needs from a policy: ``device`` and ``act`` (SB3's ``predict``)."""
 
     def __init__(self, model, deterministic: bool = True):
-        import torch
+        import torch  # deferred: torch (this module is imported without it)
 
         self.model, self.device, self.deterministic = model, torch.device("cpu"), deterministic
 
@@ -80,7 +82,7 @@ class SB3Policy:
 def without_log_folder(model):
     """``model`` with a logger that writes nothing: SB3's default one makes an empty ``SB3-<time>`` folder in the
     temp dir at every ``learn``."""
-    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.logger import Logger  # optional: Stable-Baselines3 (bench extra)
 
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model
@@ -89,14 +91,13 @@ def without_log_folder(model):
 def _model(algo: str, env, seed: int):
     """The SB3 model of a peer, at SB3's defaults (sb3-ddpg: with ``DDPG_NOISE``)."""
     if algo == "sb3-ddpg":
-        import numpy as np
-        from stable_baselines3 import DDPG
-        from stable_baselines3.common.noise import NormalActionNoise
+        from stable_baselines3 import DDPG  # optional: Stable-Baselines3 (bench extra)
+        from stable_baselines3.common.noise import NormalActionNoise  # optional: Stable-Baselines3 (bench extra)
 
         n = env.action_space.shape[0]
         noise = NormalActionNoise(np.zeros(n), DDPG_NOISE * np.ones(n))
         return without_log_folder(DDPG("MlpPolicy", env, action_noise=noise, seed=seed, verbose=0, device="cpu"))
-    from stable_baselines3 import SAC
+    from stable_baselines3 import SAC  # optional: Stable-Baselines3 (bench extra)
 
     return without_log_folder(SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu"))
 
@@ -110,11 +111,10 @@ def run_sb3(algo: str, task: str, seed: int, points: list[int], episodes: int, t
     """Train the SB3 peer ``algo`` (its defaults) on ``task`` up to each of ``points`` in turn and evaluate it
     deterministically on ``episodes`` episodes after each; returns ``{"curve": [...], "wall_s": ...}``, a row per
     point (``ROW_FIELDS``; ``train_wall_s``: the time in ``learn``, evaluation excluded)."""
-    import torch
+    import torch  # deferred: torch (this module is imported without it)
 
     torch.set_num_threads(threads)
-    from composable_sql.evaluation import rollout, summarize
-    from composable_sql.tasks import get_task, make_env
+    from composable_sql.evaluation import rollout, summarize  # deferred: loads torch; this module imports without it
 
     spec = get_task(task)
     env, eval_env = make_env(task), make_env(task)

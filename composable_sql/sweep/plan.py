@@ -22,6 +22,8 @@ import tomllib
 
 from composable_sql.config_fields import set_key
 from composable_sql.errors import CsqlError, one_line
+from composable_sql.runtime import max_threads
+from composable_sql.storage.paths import check_registry_root, check_writable
 from composable_sql.sweep.grid import (
     PEER_ALGOS,
     Trial,
@@ -32,7 +34,9 @@ from composable_sql.sweep.grid import (
     parse_seeds,
     parse_sets,
 )
+from composable_sql.sweep.peers import check_peer
 from composable_sql.sweep.store import is_uri
+from composable_sql.tasks import get_task
 
 OPTION_KEYS = ("task", "seeds", "algo", "grid", "set", "steps", "out", "registry", "cpus", "threads_per_trial",
                "address", "max_failures", "mujoco_gl", "prefill", "init")
@@ -199,8 +203,6 @@ def _registry_path(opts: SweepOptions) -> Path:
 
 
 def _check_places(opts: SweepOptions) -> tuple[str, str]:
-    from composable_sql.storage.paths import check_registry_root, check_writable
-
     if not opts.out or not opts.out.strip():
         raise CsqlError(OUT_REQUIRED, field="out")
     if is_uri(opts.out):
@@ -218,8 +220,6 @@ def _check_places(opts: SweepOptions) -> tuple[str, str]:
 
 
 def _check_resources(opts: SweepOptions) -> None:
-    from composable_sql.runtime import max_threads
-
     if not 1 <= opts.threads_per_trial <= max_threads():
         raise CsqlError(f"must be between 1 and {max_threads()} (got {opts.threads_per_trial})",
                         field="threads_per_trial")
@@ -241,8 +241,8 @@ def _check_resources(opts: SweepOptions) -> None:
 def _check_fields(algos: list[str], keys: list[tuple[str, str]]) -> None:
     """Every ``grid``/``set`` key is a learner or loop field of each of our algos (the peers take none); ``keys``:
     (the option, the key)."""
-    from composable_sql.training.algos import get_algo
-    from composable_sql.training.loop import TrainConfig
+    from composable_sql.training.algos import get_algo  # deferred: loads torch; this module imports without it
+    from composable_sql.training.loop import TrainConfig  # deferred: loads torch; this module imports without it
 
     loop = set(asdict(TrainConfig())) - {"steps", "seed"}
     for algo in algos:
@@ -258,7 +258,7 @@ def _check_fields(algos: list[str], keys: list[tuple[str, str]]) -> None:
 def check_trial(trial: Trial):
     """(spec, algo, cfg, tcfg) of one training trial (a scratch one included), from ``prepare``; a refusal names the
     trial. Fine-tuning trials: :func:`check_finetune`."""
-    from composable_sql.tasks import get_task
+    # deferred: loads torch; this module imports without it
     from composable_sql.training.algos import build_configs, get_algo, prepare
 
     try:
@@ -279,7 +279,7 @@ def check_finetune(trial: Trial, registry: str, loop: dict | None = None):
     """The ``FinetunePlan`` of a fine-tuning trial: ``plan_finetune`` as ``csql finetune --init REF`` calls it (the
     schedule at its defaults: alpha from the init's to 0.001 over half the run's updates), the init looked up in
     ``registry``; ``loop``: loop values under the trial's ``--set`` ones. A refusal names the trial."""
-    from composable_sql.training.finetune import plan_finetune
+    from composable_sql.training.finetune import plan_finetune  # deferred: loads torch; this module imports without it
 
     try:
         return plan_finetune(trial_init(trial), trial.task, trial.steps, trial.seed, overrides=learner_overrides(trial),
@@ -291,6 +291,7 @@ def check_finetune(trial: Trial, registry: str, loop: dict | None = None):
 def resolve_init(text: str, registry: Path) -> str:
     """An ``--init`` value as the trials take it: ``scratch``; a policy folder or ``.pt`` file as its absolute path;
     a registry ``name`` or ``name@v`` of ``registry`` as ``name@version``. Anything else is refused in one line."""
+    # deferred: loads torch; this module imports without it
     from composable_sql.storage.registry import Registry, is_ref, parse_ref
 
     if text == SCRATCH:
@@ -353,8 +354,7 @@ def _note_no_updates(notes: list[str], trial: Trial, tcfg) -> None:
 
 def build_plan(opts: SweepOptions) -> SweepPlan:
     """Parse, expand and check everything; nothing is started."""
-    from composable_sql.tasks import get_task
-    from composable_sql.training.algos import get_algo
+    from composable_sql.training.algos import get_algo  # deferred: loads torch; this module imports without it
 
     _check_resources(opts)
     tasks = parse_list(opts.task, "task")
@@ -364,8 +364,6 @@ def build_plan(opts: SweepOptions) -> SweepPlan:
         get_task(task)  # an unknown task is named before anything else
     for algo in algos:
         if algo in PEER_ALGOS:
-            from composable_sql.sweep.peers import check_peer
-
             check_peer(algo)
         else:
             get_algo(algo)

@@ -9,10 +9,10 @@ from composable_sql.sweep.report import METRICS
 
 
 def plot_report(report: dict, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib, only when plotting
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib, only when plotting
 
     tasks = list(report["tasks"])
     fig, axes = plt.subplots(len(METRICS), len(tasks), figsize=(4.5 * len(tasks), 3.4 * len(METRICS)),

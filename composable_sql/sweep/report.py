@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 
 from composable_sql.errors import CsqlError
+from composable_sql.sweep.grid import setting_slug
 from composable_sql.sweep.stats import describe, paired_difference
 from composable_sql.sweep.store import RESULTS_FILE, join, read_text
 
@@ -44,7 +45,6 @@ def resolve_baseline(name: str | None, runs: list[dict]) -> str | None:
     """A setting as ``baseline`` names it: its label (``sql alpha=0.1``) or its entry-name slug (``sql-alpha0.1``)."""
     if name is None:
         return None
-    from composable_sql.sweep.grid import setting_slug
 
     labels = list(dict.fromkeys(r["setting"] for r in runs))
     for r in runs:

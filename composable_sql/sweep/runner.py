@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import shutil
 import socket
 import tempfile
 import time
@@ -20,6 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from composable_sql.errors import CsqlError, one_line
+from composable_sql.sweep.grid import Trial
+from composable_sql.sweep.peers import source_module
 from composable_sql.sweep.plan import SweepPlan
 from composable_sql.sweep.store import (
     EXPERIMENT,
@@ -31,6 +35,7 @@ from composable_sql.sweep.store import (
     read_text,
     write_text,
 )
+from composable_sql.sweep.trial import run_trial
 
 MAX_TEMP_DIR = 40
 """Ray's session folder adds ~60 characters to its temp dir for socket paths, which Unix limits to ~107."""
@@ -40,8 +45,8 @@ OBJECT_STORE_CAP = 1 << 30
 
 def import_ray():
     try:
-        import ray
-        from ray import tune
+        import ray  # optional: Ray Tune (the sweep extra)
+        from ray import tune  # optional: Ray Tune (the sweep extra)
     except ImportError:
         raise CsqlError("csql sweep needs Ray Tune: pip install 'composable-sql[sweep]'") from None
     return ray, tune
@@ -81,8 +86,6 @@ def check_address(address: str) -> None:
 def start_local_ray(cpus: int, temp: str) -> None:
     """The embedded Ray: this machine only, ``cpus`` CPUs, no dashboard, a capped object store, temp files in
     ``temp`` (keep it short: Ray's socket paths are under it)."""
-    import logging
-
     ray, _ = import_ray()
     for attempt in range(2):  # on a loaded machine the raylet can miss Ray's 30 s start-up limit: try once more
         try:
@@ -98,8 +101,6 @@ def start_local_ray(cpus: int, temp: str) -> None:
 def connect(plan: SweepPlan) -> tuple[bool, str]:
     """Start or join Ray; returns (whether we started it, where it runs). A session this process holds already
     (a notebook, the tests) is used as it is."""
-    import logging
-
     ray, _ = import_ray()
     address = plan.address or os.environ.get("RAY_ADDRESS") or None
     if address:
@@ -131,7 +132,7 @@ def stored_id(plan: SweepPlan) -> str | None:
         sid = stored["id"]
     except (ValueError, KeyError, TypeError):
         raise CsqlError(f"{join(plan.out, SWEEP_FILE)} is damaged; give another `out`") from None
-    from composable_sql.training.loop import first_difference
+    from composable_sql.training.loop import first_difference  # deferred: loads torch; this module imports without it
 
     want = plan.fingerprint()
     diff = first_difference({k: stored.get(k) for k in want}, want)
@@ -160,7 +161,7 @@ def trial_dirname(trial) -> str:
 
 
 def _callback_cls():
-    from ray import tune
+    from ray import tune  # optional: Ray Tune (the sweep extra)
 
     class SweepLines(tune.Callback):
         """One line per trial start, end and error (Tune's own tables are off)."""
@@ -185,7 +186,6 @@ def _callback_cls():
 def make_tuner(plan: SweepPlan, sid: str, command: str):
     """A new Tuner for the plan, or the stored experiment restored (the same command resumes)."""
     _, tune = import_ray()
-    from composable_sql.sweep.trial import run_trial
 
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")  # experiment state at most 1 s old when killed
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: no tables (SweepLines prints one line a trial)
@@ -223,7 +223,6 @@ def collect(grid, plan: SweepPlan) -> tuple[list[dict], list[dict]]:
     errors = []
     for result in grid:
         key = result.config["trial"]
-        from composable_sql.sweep.grid import Trial
 
         trial = Trial.from_dict(key)
         text = (result.metrics or {}).get("run_json")
@@ -238,8 +237,6 @@ def collect(grid, plan: SweepPlan) -> tuple[list[dict], list[dict]]:
 def prune_checkpoints(grid, out: str) -> int:
     """Delete all but the last checkpoint of each finished trial (local storage; called after ``fit``, when the
     experiment state is final: a finished trial is never restored). Returns how many were deleted."""
-    import shutil
-
     gone = 0
     for result in grid if not is_uri(out) else ():
         if not (result.metrics or {}).get("run_json"):
@@ -253,8 +250,8 @@ def prune_checkpoints(grid, out: str) -> int:
 
 def provenance() -> dict:
     """Machine (bench/common.py's ``machine()`` in a source checkout) and the package's git commit."""
+    # deferred: loads torch; this module imports without it
     from composable_sql.storage.policy_folder import code_version
-    from composable_sql.sweep.peers import source_module
 
     info: dict = {}
     try:
@@ -276,7 +273,6 @@ def run_sweep(plan: SweepPlan, command: str, echo: Callable[[str], None] = print
         tuner, resumed = make_tuner(plan, sid, command)
         echo(f"{'resuming' if resumed else 'running'} {len(plan.trials)} trials on {where} "
              f"({plan.threads} CPU(s) each); results in {plan.out}")
-        import logging
 
         logging.getLogger("ray.tune").setLevel(logging.CRITICAL)  # a trial's traceback: SweepLines names its file
         grid = tuner.fit()

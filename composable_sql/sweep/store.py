@@ -29,7 +29,7 @@ def join(out: str, name: str) -> str:
 
 
 def _fs(out: str):
-    import pyarrow.fs
+    import pyarrow.fs  # deferred: pyarrow's filesystems, for URI folders only
 
     return pyarrow.fs.FileSystem.from_uri(out)
 
@@ -39,7 +39,7 @@ def read_text(out: str, name: str) -> str | None:
     if not is_uri(out):
         path = Path(out) / name
         return path.read_text() if path.is_file() else None
-    import pyarrow.fs
+    import pyarrow.fs  # deferred: pyarrow's filesystems, for URI folders only
 
     fs, base = _fs(out)
     if fs.get_file_info(f"{base}/{name}").type != pyarrow.fs.FileType.File:

@@ -17,10 +17,16 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from composable_sql.config_fields import set_key
+from composable_sql.errors import CsqlError
+from composable_sql.storage.cards import trained_card
 from composable_sql.sweep.grid import PEER_ALGOS, Trial
+from composable_sql.sweep.peers import run_peer
+from composable_sql.sweep.plan import check_finetune, check_trial, is_finetune, learner_overrides
+from composable_sql.tasks import get_task, make_env
 
 CHECKPOINT_FILE = "checkpoint.pt"
 ROW_KEYS = ("step", "wall_s", "train_wall_s", "mean_return", "success_rate")
@@ -30,7 +36,7 @@ def apply_trial_env(threads: int, mujoco_gl: str) -> None:
     """Per trial, before anything imports torch's kernels or MuJoCo: the CPU threads and the GL backend."""
     os.environ["MUJOCO_GL"] = mujoco_gl
     os.environ["OMP_NUM_THREADS"] = str(threads)
-    import torch
+    import torch  # deferred: torch (this module is imported without it)
 
     torch.set_num_threads(threads)
 
@@ -51,7 +57,7 @@ def scalars(row: dict) -> dict:
 
 def read_loop(path: Path) -> dict:
     """The loop state of a checkpoint (step, curve, ...), memory-mapped: its replay is not read."""
-    import torch
+    import torch  # deferred: torch (this module is imported without it)
 
     state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     return json.loads(state["loop"])
@@ -85,7 +91,7 @@ class TuneReporter:
         log_event(self.log, self.trial, "checkpoint", step=self.last_ck)
 
     def report(self, row: dict, with_checkpoint: bool) -> None:
-        from ray import tune
+        from ray import tune  # optional: Ray Tune (the sweep extra)
 
         metrics = {**scalars(row), "trial": self.trial.key}
         if not with_checkpoint:
@@ -105,7 +111,7 @@ class TuneReporter:
 
 def restore_checkpoint(target: Path) -> int:
     """Copy the trial's latest ``tune.Checkpoint`` (if any) to ``target``; returns its step (0: none)."""
-    from ray import tune
+    from ray import tune  # optional: Ray Tune (the sweep extra)
 
     ck = tune.get_checkpoint()
     if ck is None:
@@ -117,8 +123,7 @@ def restore_checkpoint(target: Path) -> int:
 
 def finished_entry(registry: str, trial: Trial, sweep_id: str):
     """(ref, card) of the entry this sweep saved for ``trial``, or None."""
-    from composable_sql.errors import CsqlError
-    from composable_sql.storage.registry import Registry
+    from composable_sql.storage.registry import Registry  # deferred: loads torch; this module imports without it
 
     reg = Registry(registry)
     for version in reversed(reg.versions(trial.entry)):
@@ -137,9 +142,7 @@ def save_trial_entry(registry: str, trial: Trial, out, sweep: dict, prefill: dic
     """Save a trained ``TrainOutput`` as the trial's registry entry (the card says which sweep and trial, and, as
     ``csql train``'s does, where a pre-fill came from). ``card``: the card to mark (a fine-tuning trial's
     ``finetuned`` card); None: ``csql train``'s card of ``out``."""
-    from composable_sql.storage.cards import trained_card
-    from composable_sql.storage.registry import Registry
-    from composable_sql.tasks import get_task, make_env
+    from composable_sql.storage.registry import Registry  # deferred: loads torch; this module imports without it
 
     if card is None:
         card = trained_card(get_task(trial.task), make_env(trial.task), out, trial.algo, sweep.get("command", ""))
@@ -163,14 +166,14 @@ def run_record(trial: Trial, curve: list, entry: str | None, wall_s: float, star
 def _rows_at_end(trial: Trial, curve: list[dict]) -> None:
     """Report a run's evaluation rows after it (peers, tabular learners: no checkpoint hook); the last one comes
     with the final report."""
-    from ray import tune
+    from ray import tune  # optional: Ray Tune (the sweep extra)
 
     for row in curve[:-1]:
         tune.report({**scalars(row), "trial": trial.key})
 
 
 def _final(record: dict) -> None:
-    from ray import tune
+    from ray import tune  # optional: Ray Tune (the sweep extra)
 
     tune.report({**scalars(record["final"]), "trial": record["key"], "done_run": True,
                  "run_json": json.dumps(record, default=float)})
@@ -180,7 +183,6 @@ def run_trial(config: dict) -> None:
     """The Ray Tune function trainable of a sweep: ``config = {"trial": Trial dict, "sweep": shared settings}``."""
     trial, sweep = Trial.from_dict(config["trial"]), config["sweep"]
     apply_trial_env(sweep["threads"], sweep["mujoco_gl"])
-    from composable_sql.sweep.plan import check_finetune, check_trial, is_finetune
 
     t0 = time.perf_counter()
     log = sweep.get("log")
@@ -191,8 +193,6 @@ def run_trial(config: dict) -> None:
         return
     _, algo_obj, cfg, tcfg = check_trial(trial)
     if trial.algo in PEER_ALGOS:
-        from composable_sql.sweep.peers import run_peer
-
         log_event(log, trial, "start", step=0)
         run = run_peer(trial, tcfg, sweep["threads"])
         _rows_at_end(trial, run["curve"])
@@ -220,7 +220,7 @@ def packaged_prefill(trial: Trial, algo_obj, cfg) -> tuple[dict | None, dict | N
     (None, None) if none."""
     if algo_obj.action != "continuous" or not algo_obj.replay:
         return None, None
-    from composable_sql.tasks import get_task, make_env
+    # deferred: loads torch; this module imports without it
     from composable_sql.training.prefill import packaged_prefill as load
 
     got = load(get_task(trial.task), make_env(trial.task), cfg.replay_size)
@@ -229,15 +229,12 @@ def packaged_prefill(trial: Trial, algo_obj, cfg) -> tuple[dict | None, dict | N
 
 def _checkpoint_at_evaluations(trial: Trial) -> bool:
     """A checkpoint at every evaluation (each reported row comes with one), unless the sweep sets checkpoint_every."""
-    from composable_sql.sweep.plan import learner_overrides
-
     return "checkpoint_every" not in {set_key(s) for s in learner_overrides(trial)}
 
 
 def _finetune(trial: Trial, sweep: dict, plan, log: str | None, t0: float) -> None:
     """``run_finetune(plan)`` as ``csql finetune`` runs it, checkpointed and reported; saves its ``finetuned`` entry."""
-    from dataclasses import replace
-
+    # deferred: loads torch; this module imports without it
     from composable_sql.training.finetune import finetuned_card, run_finetune
 
     if _checkpoint_at_evaluations(trial):
@@ -257,8 +254,7 @@ def _finetune(trial: Trial, sweep: dict, plan, log: str | None, t0: float) -> No
 
 
 def _train(trial: Trial, sweep: dict, algo_obj, cfg, tcfg, log: str | None, t0: float) -> None:
-    from composable_sql.sweep.plan import learner_overrides
-    from composable_sql.training.algos import train_on_task
+    from composable_sql.training.algos import train_on_task  # deferred: loads torch; this module imports without it
 
     extra = {"checkpoint_every": tcfg.eval_every} if _checkpoint_at_evaluations(trial) else {}
     with tempfile.TemporaryDirectory(prefix="csql-trial-") as work:
@@ -268,7 +264,6 @@ def _train(trial: Trial, sweep: dict, algo_obj, cfg, tcfg, log: str | None, t0: 
         reporter = None
         kwargs: dict = {}
         if algo_obj.replay:  # tabular learners take no checkpoint (a run takes seconds): rows come at the end
-            from dataclasses import replace
 
             reporter = TuneReporter(ck, replace(tcfg, **extra), trial, log, start)
             kwargs = {"progress": reporter, "checkpoint": ck, "resume": ck if start else None}

@@ -21,7 +21,9 @@ from composable_sql.learners.soft_dqn import SoftDQNConfig, SoftDQNLearner
 from composable_sql.learners.sql import SoftQLearner, SQLConfig
 from composable_sql.learners.tabular import QLearningConfig, SoftQConfig, TabularLearner
 from composable_sql.seeding import check_seed
+from composable_sql.tasks import get_task, make_env
 from composable_sql.training.loop import TrainConfig, TrainResult, loop_meta, train
+from composable_sql.training.prefill import check_prefill_run
 from composable_sql.training.tabular_loop import train_tabular
 
 
@@ -187,8 +189,6 @@ def prepare(
     device: str = "cpu",
 ):
     """Validate everything a training run needs; returns (spec, algo, cfg, tcfg, device)."""
-    from composable_sql.tasks import get_task
-
     spec, algo_obj = get_task(task), get_algo(algo)
     check_algo_fits(algo_obj, spec)
     cfg, tcfg = build_configs(spec, algo_obj, steps, seed, alpha, overrides, train_overrides)
@@ -206,8 +206,6 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
     ``prefill_record``: where they came from (the card's ``prefill``), kept in the checkpoint so that a resumed run
     must name the same source (passed with ``resume`` too, without ``prefill``).
     """
-    from composable_sql.tasks import make_env
-
     spec, algo_obj, cfg, tcfg, device = prepare(task, algo, *args, **kwargs)
     meta = {"task": task, "algo": algo, "seed": tcfg.seed, "config": asdict(cfg), "loop": loop_meta(tcfg)}
     if prefill_record is not None:
@@ -218,8 +216,6 @@ def train_on_task(task: str, algo: str = "sql", *args, progress=None, checkpoint
             raise CsqlError(f"needs a continuous algo, not {algo!r}", field="on_eval")
         extra["on_eval"] = on_eval
     if prefill is not None:
-        from composable_sql.training.prefill import check_prefill_run
-
         check_prefill_run(algo_obj.action, algo, resume)
         extra["prefill"] = prefill
     return algo_obj.train_fn(

@@ -26,6 +26,7 @@ import gymnasium as gym
 import torch
 from torch import Tensor, nn
 
+from composable_sql.composition.qsum import ComposedPolicy
 from composable_sql.config_fields import set_key, validate_values
 from composable_sql.errors import CsqlError
 from composable_sql.learners.sql import SoftQLearner, SQLConfig
@@ -33,6 +34,13 @@ from composable_sql.maxent.temperature import LogLinearAlpha
 from composable_sql.models.energy_policy import EnergyPolicy
 from composable_sql.models.networks import QNetwork
 from composable_sql.seeding import check_seed
+from composable_sql.storage.cards import trained_card
+from composable_sql.storage.policy_folder import WEIGHTS_FILE, sha256_file
+from composable_sql.storage.registry import Registry, entry_name_for_task, load_any
+from composable_sql.storage.spaces import check_spaces
+from composable_sql.tasks import get_task, make_env
+from composable_sql.training.algos import build_configs, get_algo, resolve_device, train_replay_learner
+from composable_sql.training.loop import loop_meta
 
 DEFAULT_ALPHA_FINAL = 1e-3
 """The paper's final temperature of fine-tuning (alpha annealed to 0.001)."""
@@ -163,8 +171,6 @@ def as_energy_policy(policy: nn.Module, card: dict, where: str) -> tuple[EnergyP
     - composed policy: Q_Sigma merged exactly by :func:`merge_weighted_q`, the fitted sampler copied;
     - a noise bank carried by the init is dropped (xi ~ N(0, I) unless ``noise_samples``).
     """
-    from composable_sql.composition.qsum import ComposedPolicy
-
     if card.get("action") == "discrete" or not isinstance(policy, EnergyPolicy):
         raise CsqlError(
             f"cannot fine-tune {where}: it is a discrete policy ({type(policy).__name__}); csql finetune takes "
@@ -214,9 +220,6 @@ def load_init(ref: str | Path, registry=None, device: str = "cpu") -> Init:
 
     Everything is read through ``storage.registry.load_any`` (hash-checked; ``.pt`` with weights_only=True).
     """
-    from composable_sql.storage.policy_folder import WEIGHTS_FILE, sha256_file
-    from composable_sql.storage.registry import Registry, load_any
-
     text = str(ref)
     reg = registry if isinstance(registry, Registry) else Registry(registry)
     policy, card = load_any(text, reg, device)
@@ -242,8 +245,6 @@ def load_init(ref: str | Path, registry=None, device: str = "cpu") -> Init:
 
 def check_init_fits(init: Init, env: gym.Env, task: str) -> None:
     """The init's observation and action spaces must be the task's (mismatch named), with continuous actions."""
-    from composable_sql.storage.spaces import check_spaces
-
     if not isinstance(env.action_space, gym.spaces.Box):
         raise CsqlError(f"task {task!r} has discrete actions; csql finetune is for continuous tasks")
     try:
@@ -321,9 +322,6 @@ def plan_finetune(
     set, hidden may not); loop: warmup_steps 0 (the init acts from step 0), learning_starts
     ``FINETUNE_LEARNING_STARTS``, then ``train_overrides``, then ``overrides``.
     """
-    from composable_sql.tasks import get_task, make_env
-    from composable_sql.training.algos import build_configs, get_algo, resolve_device
-
     spec = get_task(task)
     if spec.action != "continuous":
         raise CsqlError(f"task {task!r} has {spec.action} actions; csql finetune is for continuous tasks")
@@ -371,10 +369,6 @@ def run_finetune(plan: FinetunePlan, progress=None, checkpoint: str | Path | Non
     A checkpoint records the init's weights hash and the schedule, so resuming with another init
     or schedule is refused (``training.loop._load_checkpoint`` compares the metadata).
     """
-    from composable_sql.tasks import make_env
-    from composable_sql.training.algos import train_replay_learner
-    from composable_sql.training.loop import loop_meta
-
     learner = build_learner(plan)
     meta = {"task": plan.task, "algo": "sql-finetune", "seed": plan.tcfg.seed, "config": asdict(plan.cfg),
             "loop": loop_meta(plan.tcfg), "init": plan.init.parent.get("weights_sha256") or plan.init.ref,
@@ -386,9 +380,6 @@ def run_finetune(plan: FinetunePlan, progress=None, checkpoint: str | Path | Non
 
 def finetuned_card(plan: FinetunePlan, out, command: str) -> dict:
     """The ``finetuned`` card: a trained card plus ``parents`` (the init, with hashes) and ``finetune``."""
-    from composable_sql.storage.cards import trained_card
-    from composable_sql.tasks import make_env
-
     card = trained_card(plan.spec, make_env(plan.task), out, "sql", command, kind="finetuned")
     card["parents"] = [plan.init.parent]
     card["finetune"] = {
@@ -404,8 +395,6 @@ def finetuned_card(plan: FinetunePlan, out, command: str) -> dict:
 
 def default_entry_name(task: str) -> str:
     """``<task>-finetuned`` (made a valid entry name)."""
-    from composable_sql.storage.registry import entry_name_for_task
-
     return entry_name_for_task(f"{task}-finetuned")
 
 

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from composable_sql.composition.entry import load_parent
 from composable_sql.errors import CsqlError
 from composable_sql.storage.policy_folder import TRANSITIONS_FILE
 from composable_sql.storage.spaces import check_spaces
+from composable_sql.tasks import get_task
+from composable_sql.tasks.exploration_data import PACKAGED_PREFIX, load_exploration_data
 
 
 def check_prefill_run(action: str, algo: str, resume) -> None:
@@ -37,8 +40,6 @@ def check_can_relabel(spec) -> None:
 def check_same_dynamics(source_task, spec, ref: str) -> None:
     """The source's transitions must come from the task's simulator setup (``TaskSpec.dynamics``): fitting spaces
     alone do not make another env's transitions this task's."""
-    from composable_sql.tasks import get_task
-
     if not isinstance(source_task, str) or not source_task:
         raise CsqlError(f"{ref}: its card names no task, so its transitions cannot be checked", field="prefill")
     if source_task == spec.name:
@@ -73,8 +74,6 @@ def load_prefill(ref: str, registry, spec, env, replay_size: int) -> tuple[dict,
     Refused: a source storing no transitions, other spaces than the task's, another simulator setup (a source task
     with other ``TaskSpec.dynamics``), a task that cannot relabel, and more rows than the replay holds. (With
     n-step targets each pre-filled row is a 1-step window: ``add_rows``.)"""
-    from composable_sql.composition.entry import load_parent
-
     check_can_relabel(spec)  # before loading anything
     source = load_parent(ref, registry)
     check_spaces(source.card, env, what=f"`prefill` {ref}")
@@ -100,7 +99,6 @@ def packaged_prefill(spec, env, replay_size: int) -> tuple[dict, dict] | None:
     name = getattr(spec, "default_prefill", None)
     if not name:
         return None
-    from composable_sql.tasks.exploration_data import PACKAGED_PREFIX, load_exploration_data
 
     data, made = load_exploration_data(name)
     n_obs = int(np.prod(env.observation_space.shape))

@@ -36,7 +36,7 @@ LEARNER_OVERRIDES = {"target_tau": 0.005, "target_update_interval": 1, "n_step":
 @lru_cache(maxsize=1)
 def mw_task_names() -> tuple[str, ...]:
     """The Meta-World v3 task names (imports metaworld on first use)."""
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # deferred: Meta-World takes ~1 s to import
 
     return tuple(sorted(ALL_V3_ENVIRONMENTS))
 
@@ -47,7 +47,7 @@ class MetaWorldEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, env_name: str = "reach-v3", benchmark_seed: int = 0):
-        import metaworld
+        import metaworld  # deferred: Meta-World takes ~1 s to import
 
         self.env_name = env_name
         mt1 = metaworld.MT1(env_name, seed=benchmark_seed)  # the benchmark's 50 goals of this task

@@ -77,8 +77,8 @@ def explore_terms(hand_before: np.ndarray, hand_after: np.ndarray) -> dict[str, 
 @lru_cache(maxsize=1)
 def _reach_variant_class():
     """SawyerReachEnvV3 with its goal drawn from a box of ours (defined lazily: imports metaworld)."""
-    from gymnasium.spaces import Box
-    from metaworld.envs.sawyer_reach_v3 import SawyerReachEnvV3
+    from gymnasium.spaces import Box  # deferred: gymnasium's MuJoCo envs, only when one is made
+    from metaworld.envs.sawyer_reach_v3 import SawyerReachEnvV3  # deferred: Meta-World takes ~1 s to import
 
     class ReachVariantEnv(SawyerReachEnvV3):
         def __init__(self, goal_low: np.ndarray, goal_high: np.ndarray):

@@ -52,7 +52,7 @@ def import_robosuite():
             private.CONSOLE_LOGGING_LEVEL = "ERROR"  # type: ignore[attr-defined]
             private.FILE_LOGGING_LEVEL = None  # type: ignore[attr-defined]
             sys.modules["robosuite.macros_private"] = private
-    import robosuite
+    import robosuite  # deferred: robosuite takes 1-2 s to import
 
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     return robosuite
@@ -61,7 +61,9 @@ def import_robosuite():
 def osc_position_config(robot: str = "Panda") -> dict:
     """The composite controller config of OSC_POSITION deltas for one arm (the part config, wrapped)."""
     import_robosuite()
-    from robosuite.controllers import load_part_controller_config
+    from robosuite.controllers import load_part_controller_config  # deferred: robosuite takes 1-2 s to import
+
+    # deferred: robosuite takes 1-2 s to import
     from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
 
     part = load_part_controller_config(default_controller="OSC_POSITION")

@@ -31,7 +31,7 @@ CONTROL_FREQ = 20
 @lru_cache(maxsize=1)
 def rs_env_names() -> tuple[str, ...]:
     """robosuite's own environment names (imports robosuite on first use; our family scene excluded)."""
-    from composable_sql.tasks.robosuite.scene import import_robosuite
+    from composable_sql.tasks.robosuite.scene import import_robosuite  # deferred: imports robosuite (1-2 s)
 
     suite = import_robosuite()
     return tuple(sorted(n for n in suite.ALL_ENVIRONMENTS if n != "ComposableScene"))
@@ -48,6 +48,7 @@ class RobosuiteEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, env_name: str = "Lift", horizon: int = HORIZON):
+        # deferred: imports robosuite (1-2 s)
         from composable_sql.tasks.robosuite.scene import import_robosuite, osc_position_config
 
         suite = import_robosuite()
