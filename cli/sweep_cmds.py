@@ -1,6 +1,6 @@
 """``csql sweep`` (seeds x tasks x settings x inits on Ray Tune) and ``csql sweep-report`` (tables, a figure).
 
-Thin: parse, call ``composable_sql.sweep.plan`` / ``sweep_runner`` / ``sweep_report``, print.
+Thin: parse, call ``composable_sql.sweep.plan`` / ``runner`` / ``report``, print.
 """
 
 from __future__ import annotations

@@ -56,16 +56,16 @@ def _patch(point: str, n: int) -> None:
 
         training.torch.save = save  # the torch module: every torch.save of this process (only checkpoints here)
     elif point == "registry-save":
-        import composable_sql.storage.policy_folder as policy_io
+        import composable_sql.storage.policy_folder as policy_folder
 
-        real_file = policy_io.save_file
+        real_file = policy_folder.save_file
 
         def save_file(tensors, path, *args, **kwargs):
             real_file(tensors, path, *args, **kwargs)
-            if str(path).endswith(policy_io.WEIGHTS_FILE) and hit():
+            if str(path).endswith(policy_folder.WEIGHTS_FILE) and hit():
                 _die()
 
-        policy_io.save_file = save_file
+        policy_folder.save_file = save_file
     elif point == "step":
         from composable_sql.learners.replay import ReplayBuffer
 

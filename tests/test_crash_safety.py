@@ -23,7 +23,7 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-import composable_sql.storage.policy_folder as policy_io
+import composable_sql.storage.policy_folder as policy_folder
 import composable_sql.training.loop as training
 from composable_sql.cli.main import app
 from composable_sql.errors import CsqlError
@@ -162,8 +162,8 @@ def _assert_same_run(run: Path, baseline: Path, name: str = "multigoal") -> None
     assert [e.ref for e in reg.entries()] == [f"{name}@1"]  # one whole entry, no partial one
     assert reg.verify() == [(f"{name}@1", True, "ok")]
     assert not [p for p in reg.root.iterdir() if ".tmp-" in p.name]  # a killed save's temp is swept by the next
-    got = load_file(reg.path(name, 1) / policy_io.WEIGHTS_FILE)
-    want = load_file(base.path(name, 1) / policy_io.WEIGHTS_FILE)
+    got = load_file(reg.path(name, 1) / policy_folder.WEIGHTS_FILE)
+    want = load_file(base.path(name, 1) / policy_folder.WEIGHTS_FILE)
     _assert_same_tensors(got, want)
     ck, ck0 = _checkpoint(run / "ck.pt"), _checkpoint(baseline / "ck.pt")
     _assert_same_tensors(ck["learner"], ck0["learner"])  # networks, optimizers, generators
@@ -234,7 +234,7 @@ def test_a_full_disk_during_a_save_is_one_line_and_damages_nothing(tmp_path, mon
         raise OSError(errno.ENOSPC, "No space left on device")
 
     if where == "weights":
-        monkeypatch.setattr(policy_io, "save_file", full)
+        monkeypatch.setattr(policy_folder, "save_file", full)
     elif where == "card":
         import composable_sql.storage.registry as registry
 
@@ -260,7 +260,7 @@ def test_a_full_disk_during_the_save_of_csql_train_is_one_line(tmp_path, monkeyp
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(policy_io, "save_file", full)
+    monkeypatch.setattr(policy_folder, "save_file", full)
     res = runner.invoke(app, [*TRAIN[:4], "60", *TRAIN[5:], "--registry", str(root)])
     assert res.exit_code == 1, res.output
     assert res.stderr.strip().splitlines()[-1] == (f"error: could not save 'multigoal' in the registry {root} "

@@ -147,7 +147,7 @@ def test_a_checkpoint_from_before_a_config_field_existed_resumes_at_its_original
 
 
 def test_a_checkpoint_naming_a_removed_field_resumes_at_its_default_and_is_refused_at_another_value(tmp_path):
-    """Fields removed since (config_docs.REMOVED_FIELDS): at the value runs now behave as, the checkpoint resumes;
+    """Fields removed since (config_fields.REMOVED_FIELDS): at the value runs now behave as, the checkpoint resumes;
     at another one it is refused in one line naming the field."""
     from composable_sql.config_fields import REMOVED_FIELDS
     from composable_sql.errors import CsqlError

@@ -162,7 +162,7 @@ def test_infinite_weights_are_refused_on_save_and_on_load_but_tabular_tables_may
         save_policy(tmp_path / "t2", TabularPolicy(3, 2, 0.5, 0.9, q=table), {"kind": "trained"})
 
 
-# -- cards written before options were removed (issue 36; config_docs.REMOVED_FIELDS) ----------------------------
+# -- cards written before options were removed (issue 36; config_fields.REMOVED_FIELDS) ----------------------------
 
 GOLDEN_ENTRY = __import__("pathlib").Path(__file__).parent / "golden" / "registry" / "golden-multigoal" / "1"
 OLD_SQL_LEARNER = {

@@ -3,7 +3,7 @@
 For constituents with soft Q-functions Q_i (rewards r_i) and weights w_i,
   Q_Sigma(s, a) = sum_i w_i Q_i(s, a),   pi_Sigma(a|s) ∝ exp(Q_Sigma(s, a) / alpha),
 which is the policy of the combined reward r_C = sum_i w_i r_i up to the bound of
-``bounds_continuous`` / ``bounds``. Weights default to the mean 1/n (the paper); (1, 1) is
+``composition.bounds`` / ``maxent.divergence``. Weights default to the mean 1/n (the paper); (1, 1) is
 the reference code's plain sum (the same policy as the mean at alpha / 2).
 
 - continuous: :class:`ComposedPolicy` holds the frozen constituent Q-networks and its own

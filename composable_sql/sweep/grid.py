@@ -3,7 +3,7 @@
 No Ray here: parsing (``seeds`` ``0-9``, ``grid`` ``KEY=V1,V2``, ``;`` between values of list-valued fields such as
 ``hidden=64,64;128,128``), expansion in a fixed order, and the registry entry name of each trial
 (``<task>-<setting-slug>-s<seed>``, never shared by two trials of a sweep). Checking the values against the
-learners' configs is ``sweep_plan``'s job (through ``composable_sql.training.algos.prepare``).
+learners' configs is ``sweep.plan``'s job (through ``composable_sql.training.algos.prepare``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from composable_sql.config_fields import set_key
 from composable_sql.errors import CsqlError
 
 PEER_ALGOS = ("sb3-sac", "sb3-ddpg")
-"""Stable-Baselines3 learners run beside ours (``sweep_peers``); they take no ``grid`` axes or learner fields."""
+"""Stable-Baselines3 learners run beside ours (``sweep.peers``); they take no ``grid`` axes or learner fields."""
 MAX_SWEEP_SEEDS = 10_000
 """The most seeds ``seeds`` takes (each is a trial per task and setting; a typo like ``0-99999999`` is refused
 before it is expanded)."""

@@ -1,6 +1,6 @@
 """``csql sweep-report``'s numbers: per task and setting, success and return over seeds at the end and at every
 evaluation budget (mean, IQM, 95% bootstrap interval), the paired difference to a baseline setting, and the
-success over all tasks (stratified by task). Reads ``<out>/results.json`` (``sweep_runner``); no Ray needed.
+success over all tasks (stratified by task). Reads ``<out>/results.json`` (``sweep.runner``); no Ray needed.
 """
 
 from __future__ import annotations

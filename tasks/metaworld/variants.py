@@ -160,7 +160,7 @@ def reach_metrics(final_infos: list[dict]) -> dict:
     return {"final_goal_distance": float(np.mean([float(i["obj_to_target"]) for i in final_infos]))}
 
 
-# the same loop and learner defaults as mw/<task> (Polyak targets: the lead's reach-v3 check, metaworld_tasks.py)
+# the same loop and learner defaults as mw/<task> (Polyak targets: the lead's reach-v3 check, metaworld/suite.py)
 _MW = dict(horizon=HORIZON, default_steps=50_000, train_overrides={"eval_every": 10_000, "eval_episodes": 10},
            learner_overrides={"target_tau": 0.005, "target_update_interval": 1})
 register_task(TaskSpec(
@@ -171,7 +171,7 @@ register_task(TaskSpec(
 register_task(TaskSpec(
     name="mw-reach-left", factory=lambda **kw: MetaWorldVariantEnv("reach-left", **kw),
     description="Meta-World reach with the goal on the left (x in [-0.3, -0.1]), 39-d obs",
-    # reach-v3's reward on a left goal: reach-v3's alpha (0.3, metaworld_tasks.py)
+    # reach-v3's reward on a left goal: reach-v3's alpha (0.3, metaworld/suite.py)
     default_alpha=0.3, reward_terms=("reward",), metrics=reach_metrics, **_MW,
 ))
 for _variant, _goal in POINT_GOALS.items():
