@@ -2,6 +2,10 @@
 
 A combined task steps one env per constituent in lockstep with the same actions (they must
 share dynamics: equal spaces, and equal observations after every reset and step, checked).
+Constituents that can share one simulator step it once: when the first env has ``view(task)`` (the
+arm family), the others are views of its scene, which report their part of each reset and step
+(``view_reset``, ``view_step``) from the state the first env's reset and step left, the same
+observations, rewards and infos as separate envs given the same seed and actions.
 Its reward is the composition's r_C = sum_i w_i r_i with w_i = 1/n (the paper's mean; docs/design.md),
 where r_i is the sum of the terms the constituent declares in ``info['reward_terms']`` (checked
 against its reward, so an undeclared term is an error, not a silent mismatch). It ends when
@@ -42,7 +46,10 @@ class CombinedEnv(gym.Env):
     def __init__(self, specs: Sequence[TaskSpec], weights: Sequence[float] | None = None, **kwargs: Any):
         self.names = [s.name for s in specs]
         self._kwargs = dict(kwargs)
-        self.envs = [s.factory(**kwargs) for s in specs]
+        first = specs[0].factory(**kwargs)
+        views = _views(first, [s.name for s in specs[1:]])
+        self.shared = views is not None  # one simulator: envs[1:] are views of envs[0]'s
+        self.envs = [first, *(views if views is not None else [s.factory(**kwargs) for s in specs[1:]])]
         n = len(self.envs)
         self.weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, np.float64)
         first = self.envs[0]
@@ -68,12 +75,18 @@ class CombinedEnv(gym.Env):
         super().reset(seed=seed)
         if seed is None:  # one start for all: each constituent's own unseeded reset would draw its own
             seed = int(self.np_random.integers(SEED_BOUND))
-        outs = [env.reset(seed=seed, options=options) for env in self.envs]
+        if self.shared:
+            outs = [self.envs[0].reset(seed=seed, options=options), *(e.view_reset() for e in self.envs[1:])]
+        else:
+            outs = [env.reset(seed=seed, options=options) for env in self.envs]
         obs = self._same([o for o, _ in outs], "reset")
         return obs, {**outs[0][1], "parts": dict(zip(self.names, [i for _, i in outs], strict=True))}
 
     def step(self, action):
-        outs = [env.step(action) for env in self.envs]
+        if self.shared:
+            outs = [self.envs[0].step(action), *(e.view_step() for e in self.envs[1:])]
+        else:
+            outs = [env.step(action) for env in self.envs]
         obs = self._same([o[0] for o in outs], "a step")
         terms, parts, total = {}, {}, 0.0
         for name, w, (_, rew, _, _, info) in zip(self.names, self.weights, outs, strict=True):
@@ -93,7 +106,7 @@ class CombinedEnv(gym.Env):
         return obs, total, terminated, truncated, info
 
     def close(self) -> None:
-        for env in self.envs:
+        for env in self.envs[:1] if self.shared else self.envs:  # views share the first env's simulator
             env.close()
 
     def __reduce__(self):
@@ -122,6 +135,18 @@ class CombinedEnv(gym.Env):
             for k, v in (got if isinstance(got, dict) else {}).items():
                 out.setdefault(k, v)
         return out
+
+
+def _views(first: gym.Env, names: list[str]) -> list[gym.Env] | None:
+    """Views of ``first``'s simulator for the tasks ``names`` (``first.view``), or None when it has none or one of
+    the tasks is not of its family."""
+    view = getattr(first, "view", None)
+    if view is None:
+        return None
+    try:
+        return [view(name) for name in names]
+    except CsqlError:
+        return None
 
 
 def rebuild(names: list[str], weights: list[float], kwargs: dict, rng_state: dict | None) -> CombinedEnv:

@@ -205,6 +205,36 @@ def test_combined_reach_left_and_avoid_steps_with_the_mean_reward():
     env.close()
 
 
+def test_a_combined_arm_task_steps_one_scene_and_matches_separate_envs():
+    """The combined arm env steps one simulator (its constituents are views of one scene) and reports exactly what
+    two separate scenes, reset with the same seed and given the same actions, report."""
+    from composable_sql.tasks.combined import CombinedEnv
+
+    names = ("reach-left", "avoid-obstacle")
+    shared = CombinedEnv([get_task(n) for n in names])
+    assert shared.shared and shared.envs[1].scene is shared.envs[0].scene
+    separate = CombinedEnv([get_task(n) for n in names])
+    separate.envs[1] = rt.ManipulationEnv(names[1])  # its own scene: the lockstep of two simulators
+    separate.shared = False
+    rng = np.random.default_rng(0)
+    for seed in (3, 4):
+        (o1, i1), (o2, i2) = shared.reset(seed=seed), separate.reset(seed=seed)
+        assert np.array_equal(o1, o2) and i1["parts"]["avoid-obstacle"]["clearance"] == i2["parts"][
+            "avoid-obstacle"]["clearance"]
+        for _ in range(60):
+            a = rng.uniform(-1, 1, 3).astype(np.float32)
+            a1, a2 = shared.step(a), separate.step(a)
+            assert np.array_equal(a1[0], a2[0]) and a1[1] == a2[1] and a1[2:4] == a2[2:4]
+            assert a1[4]["reward_terms"] == a2[4]["reward_terms"] and a1[4]["success"] == a2[4]["success"]
+            for n in names:
+                p1, p2 = a1[4]["parts"][n], a2[4]["parts"][n]
+                assert p1.keys() == p2.keys()
+                assert all(np.array_equal(p1[k], p2[k]) if isinstance(p1[k], np.ndarray) else p1[k] == p2[k]
+                           for k in p1)
+    shared.close()
+    separate.close()
+
+
 def test_recorder_hooks(envs):
     import mujoco
 

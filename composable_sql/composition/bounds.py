@@ -34,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from composable_sql.maxent.soft_value import sample_uniform_actions, soft_value_importance, uniform_log_prob
-from composable_sql.models.networks import PairMLP
+from composable_sql.models.networks import PairMLP, states_per_chunk
 from composable_sql.seeding import random_rows
 
 PartsFn = Callable[[Tensor, Tensor], Tensor]
@@ -53,7 +53,6 @@ def composition_steps_importance(
     action_dim: int,
     generator: torch.Generator,
     n_samples: int = 1024,
-    chunk: int = 256,
 ) -> tuple[Tensor, Tensor]:
     """Per-state gap g(s) and Lemma-1 term alpha * D(s), by importance sampling; obs [B, S] -> ([B], [B]).
 
@@ -61,7 +60,8 @@ def composition_steps_importance(
     from the same ``n_samples`` uniform actions per state (reward units). At n = 2,
     alpha * D / alpha equals :func:`composable_sql.maxent.divergence.renyi_half_importance` on the same samples.
     Each V is biased low by O(1/M), so either term can come out slightly negative when the
-    constituents agree. States are processed ``chunk`` at a time.
+    constituents agree. States are processed a few at a time (``models.networks.states_per_chunk``); the actions
+    are drawn chunk after chunk from ``generator``, the same numbers as one draw for all states.
     """
     if not (math.isfinite(alpha) and alpha > 0):
         raise ValueError(f"continuous bounds need alpha > 0 (got {alpha})")
@@ -69,7 +69,7 @@ def composition_steps_importance(
     log_q = uniform_log_prob(action_dim)
     gaps, spreads = [], []
     with torch.no_grad():
-        for o in obs.split(chunk):
+        for o in obs.split(states_per_chunk(n_samples)):
             acts = sample_uniform_actions(o.shape[0], n_samples, action_dim, generator, o.device)
             vals = q_parts(o, acts)  # [n, b, M]
             n = vals.shape[0]

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from composable_sql.errors import CsqlError
 from composable_sql.maxent.soft_value import sample_uniform_actions, soft_value_importance
-from composable_sql.models.networks import PairMLP
+from composable_sql.models.networks import PairMLP, states_per_chunk
 
 CORRECTION_HIDDEN = (64, 64)
 
@@ -100,7 +100,8 @@ def fit_correction(
     weights = torch.tensor(w, dtype=torch.float32, device=dev)
     with torch.no_grad():
         acts_next = sample_uniform_actions(n, samples, policy.act_dim, gen, dev)  # [N, M, A]
-        chunks = list(zip(t["next_obs"].split(512), acts_next.split(512), strict=True))
+        per = states_per_chunk(samples)
+        chunks = list(zip(t["next_obs"].split(per), acts_next.split(per), strict=True))
         q_next = torch.cat([policy.q_parts(o, a) for o, a in chunks], 1)
         y0 = correction_targets(q_next, weights, torch.zeros(n, samples, device=dev), alpha, gamma, term)
     scale = float(y0.abs().mean().clamp_min(1e-6))  # fit in units of the first targets' size

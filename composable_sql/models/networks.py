@@ -70,6 +70,17 @@ class Sampler(nn.Module):
         return torch.tanh(self.net(obs, xi))
 
 
+PARTICLE_ROWS = 4096
+"""Rows (states x particles) per chunk when a network is evaluated on many particles of many states at once."""
+
+
+def states_per_chunk(particles: int, rows: int = PARTICLE_ROWS) -> int:
+    """States per chunk so that a chunk holds about ``rows`` (state, particle) rows: activations of a few MB stay in
+    the CPU's caches (on 2 CPU cores, C of ``composition.correction`` on 33 000 x 128 rows took 1.5 s in chunks of
+    4096 rows against 2.3 s in chunks of 65 536, with the same values)."""
+    return max(1, rows // max(1, int(particles)))
+
+
 def fused_adam_ok(device: torch.device) -> bool:
     """Fused Adam (one kernel per step) exists for CPU and CUDA; ~3x faster step on CPU."""
     return device.type in ("cpu", "cuda")

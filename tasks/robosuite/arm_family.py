@@ -199,6 +199,16 @@ class ManipulationEnv(gym.Env):
         fresh = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
         self.scene.rng.bit_generator.state = fresh.bit_generator.state  # in place: samplers hold this object
         self.scene.reset()
+        return self.view_reset()
+
+    def view(self, task: str) -> ManipulationEnv:
+        """Another task of the family on this env's scene (the same dynamics, one simulator): a combined task resets
+        and steps this env, and asks each view for its own part of the same start and step (``view_reset``,
+        ``view_step``). A view never resets or steps the scene itself."""
+        return ManipulationEnv(task=task, horizon=self.horizon, scene=self.scene)
+
+    def view_reset(self):
+        """This task's start on the scene as it stands (just reset): observation and info."""
         self.t, self.collided, self.reached = 0, False, False
         eef = self.scene.eef_pos()
         info = {"eef_pos": eef, "cube_pos": self.scene.cube_pos(), "collision": False, "success": False,
@@ -210,6 +220,10 @@ class ManipulationEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(3), -1.0, 1.0)
         self.scene.step(a)
+        return self.view_step()
+
+    def view_step(self):
+        """This task's part of the step the scene has just taken: observation, reward, flags and info."""
         self.t += 1
         eef, vel, cube = self.scene.eef_pos(), self.scene.eef_vel(), self.scene.cube_pos()
         clearance = column_clearance(eef)
@@ -314,7 +328,7 @@ a random 25 000 of reach-left's 31 000). The registry cuts a sample that would p
 DEFAULTS = dict(
     horizon=HORIZON, default_alpha=0.1, metrics=manipulation_metrics,
     dynamics="robosuite Panda OSC_POSITION, table, cube, visual column",  # one scene for the whole family
-    train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 2500, "eval_episodes": 10,
+    train_overrides={"warmup_steps": 1000, "learning_starts": 1000, "eval_every": 4000, "eval_episodes": 10,
                      "state_sample": STATE_SAMPLE},
 )
 DEFAULT_STEPS = {"reach": 8000, "avoid": 10_000, "push": 15_000, "explore": 15_000}
