@@ -12,6 +12,7 @@ packaged pre-fill, the task's steps, evaluation and state sample, torch's defaul
 - other: the rest of the command's wall time (the loop's bookkeeping, the CLI's output).
 
     python bench/profile_arm.py --name profile_arm_before
+    python bench/profile_arm.py --site /tmp/csql_time_to_skill/site-c4098d1 --name profile_arm_before   # a version
 """
 
 from __future__ import annotations
@@ -114,7 +115,12 @@ def main() -> None:
     ap.add_argument("--task", default="reach-left")
     ap.add_argument("--steps", type=int, default=None, help="env steps (default: the task's)")
     ap.add_argument("--name", default="profile_arm")
+    ap.add_argument("--site", default=None,
+                    help="profile the package installed in this folder (e.g. one of bench/time_to_skill's installed "
+                         "versions) instead of this checkout's")
     args = ap.parse_args()
+    if args.site:
+        sys.path.insert(0, str(Path(args.site).resolve()))  # ahead of the checkout: its composable_sql is imported
     install(args.task)
     from composable_sql.cli.main import app
     from composable_sql.tasks import get_task
@@ -134,7 +140,10 @@ def main() -> None:
     rows = {p: round(TIMES[p], 3) for p in phases}
     rows["other"] = round(total - sum(TIMES[p] for p in phases), 3)
     per_step = {p: round(1000 * s / steps, 3) for p, s in rows.items()}
+    import composable_sql
+
     result = {"benchmark": "profile_arm", "command": command(), "machine": machine(), "task": args.task,
+              "package": str(Path(composable_sql.__file__).parent),
               "steps": steps, "updates": CALLS["updates"], "total_s": round(total, 2),
               "seconds": rows, "ms_per_env_step": per_step, "calls": dict(CALLS)}
     path = write_json(args.name, result)

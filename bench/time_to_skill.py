@@ -9,7 +9,8 @@ runs its own committed code), in a registry of its own, exactly the commands a u
     csql compose reach-left avoid-obstacle
     csql eval reach-left+avoid-obstacle --task reach-left+avoid-obstacle --episodes 50 --json
 
-(``--registry``, ``--threads 1`` and ``--quiet`` change where and how fast, not what is learned.) Kept per command: the
+(``--registry``, ``--threads 1``, ``OMP_NUM_THREADS=1`` and ``--quiet`` change where and how fast, not what is
+learned.) Kept per command: the
 wall time; per seed: the trained entries' final evaluation success and the composed policy's 50-episode rates, so
 that a speed-up that changed what is learned shows. Each (seed, version) pair is a Ray Tune trial (embedded local Ray,
 one CPU per trial; two at once on a 2-core machine, the seed's two versions together, so both see the same load).
@@ -49,8 +50,7 @@ def commands(seed: int, registry: str) -> dict[str, list[str]]:
         "train reach-left": ["train", "--task", REACH, "--seed", str(seed), *where, "--quiet"],
         "train avoid-obstacle": ["train", "--task", AVOID, "--seed", str(seed), *where, "--quiet"],
         "compose": ["compose", REACH, AVOID, *where],
-        "eval": ["eval", COMBINED, "--task", COMBINED, "--registry", registry, "--threads", "1", "--episodes", "50",
-                 "--json"],
+        "eval": ["eval", COMBINED, "--task", COMBINED, "--registry", registry, "--episodes", "50", "--json"],
     }
 
 
@@ -82,7 +82,8 @@ def run_trial(config: dict) -> None:
 
         shutil.rmtree(registry)
     registry.mkdir(parents=True)
-    env = {**os.environ, "PYTHONPATH": str(config["site"]), "CSQL_DEBUG": ""}
+    # one torch thread for every command (csql eval has no --threads): two trials share the 2 cores
+    env = {**os.environ, "PYTHONPATH": str(config["site"]), "CSQL_DEBUG": "", "OMP_NUM_THREADS": "1"}
     out: dict = {"seed": seed, "version": version, "rev": config["rev"], "wall_s": {}}
     for step, args in commands(seed, str(registry)).items():
         t0 = time.perf_counter()
