@@ -164,6 +164,8 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/csql_time_to_skill", help="installed versions, registries, Ray's folder")
     ap.add_argument("--address", default=None, help="an existing Ray cluster (default: an embedded local Ray)")
     ap.add_argument("--name", default="time_to_skill")
+    ap.add_argument("--report", action="store_true",
+                    help="write the JSON and figure from the trials the experiment has finished so far; run nothing")
     args = ap.parse_args()
     if args.seeds <= 0 or args.jobs <= 0:
         raise SystemExit("--seeds and --jobs must be positive")
@@ -178,8 +180,16 @@ def main() -> None:
         if sha.returncode != 0:
             raise SystemExit(f"--{label}: {rev!r} is not a git revision of this checkout")
         revs[label] = sha.stdout.strip()
-    sites = {label: str(install(rev, work)) for label, rev in revs.items()}
     experiment = work / args.name
+    if args.report:
+        if not tune.Tuner.can_restore(str(experiment)):
+            raise SystemExit(f"--report: no experiment at {experiment}")
+        found = tune.ExperimentAnalysis(str(experiment)).trials
+        trials = [json.loads(t.last_result["result"]) for t in found if "result" in (t.last_result or {})]
+        if not trials:
+            raise SystemExit(f"--report: no trial of {experiment} has finished")
+        return write_report(trials, args, revs, None, planned=len(found))
+    sites = {label: str(install(rev, work)) for label, rev in revs.items()}
     t0 = time.perf_counter()
     if args.address:
         ray.init(address=args.address)
@@ -200,16 +210,25 @@ def main() -> None:
     errors = [str(r.error).splitlines()[0] for r in results if r.error]
     if errors:
         raise SystemExit(f"{len(errors)} trial(s) failed (run the same command again to retry them): {errors[0]}")
-    trials = [json.loads(r.metrics["result"]) for r in results]
+    write_report([json.loads(r.metrics["result"]) for r in results], args, revs, t0, planned=len(results))
+
+
+def write_report(trials: list[dict], args, revs: dict, t0: float | None, planned: int) -> None:
+    """bench/results/<name>.json (every trial's numbers, the summary, command, machine) and its figure; only the seeds
+    both versions finished are summarized. ``t0``: when the run started (None for ``--report``, which runs nothing)."""
+    both = sorted({t["seed"] for t in trials if t["version"] == "before"} & {t["seed"] for t in trials
+                                                                             if t["version"] == "after"})
+    trials = sorted((t for t in trials if t["seed"] in both), key=lambda t: (t["seed"], t["version"]))
     summary = summarize(trials, ["before", "after"])
     payload = {"benchmark": "time_to_skill", "command": command(), "machine": machine(), "config": vars(args),
                "revisions": revs, "commands": {k: "csql " + " ".join(v) for k, v in commands(0, "REG").items()},
-               "wall_s": round(time.perf_counter() - t0, 1), "summary": summary,
-               "trials": sorted(trials, key=lambda t: (t["seed"], t["version"]))}
+               "trials_planned": planned, "seeds_finished": both,
+               "wall_s": None if t0 is None else round(time.perf_counter() - t0, 1), "summary": summary,
+               "trials": trials}
     print(f"wrote {write_json(args.name, payload)}")
     plot(summary, ["before", "after"], RESULTS / f"{args.name}.png",
          f"{args.name}: the four used-by commands at their defaults, before ({revs['before']}) and after "
-         f"({revs['after']}), seeds {args.seed_start}-{args.seed_start + args.seeds - 1}, two trials at once")
+         f"({revs['after']}), seeds {', '.join(map(str, both))}, two trials at once")
     print(f"wrote {RESULTS / f'{args.name}.png'}")
     print(json.dumps({k: v for k, v in summary.items() if k not in ("before", "after")}, indent=1))
 
