@@ -228,7 +228,7 @@ def write_report(trials: list[dict], args, revs: dict, t0: float | None, planned
     print(f"wrote {write_json(args.name, payload)}")
     plot(summary, ["before", "after"], RESULTS / f"{args.name}.png",
          f"{args.name}: the four used-by commands at their defaults, before ({revs['before']}) and after "
-         f"({revs['after']}), seeds {', '.join(map(str, both))}, two trials at once")
+         f"({revs['after']}),\nseeds {', '.join(map(str, both))}, two trials at once, one torch thread each")
     print(f"wrote {RESULTS / f'{args.name}.png'}")
     print(json.dumps({k: v for k, v in summary.items() if k not in ("before", "after")}, indent=1))
 
