@@ -194,8 +194,9 @@ def main() -> None:
     if args.address:
         ray.init(address=args.address)
     else:
-        ray.init(num_cpus=args.jobs, include_dashboard=False, object_store_memory=200 * 2**20,
-                 _temp_dir=str(work / "ray"), log_to_driver=False)
+        from composable_sql.sweep.runner import start_local_ray, temp_dir
+
+        start_local_ray(args.jobs, temp_dir(str(work)))  # csql sweep's embedded Ray
     trainable = tune.with_resources(_flat, {"cpu": 1})
     if tune.Tuner.can_restore(str(experiment)):
         tuner = tune.Tuner.restore(str(experiment), trainable, resume_errored=True)
