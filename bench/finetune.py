@@ -45,6 +45,8 @@ FAMILIES = {
                   "inits": {"maxent": "sql", "ddpg": "ddpg"}},
     "compose": {"pretrain": ("reach-left", "avoid-obstacle"), "tasks": ("reach-left+avoid-obstacle",),
                 "inits": {"composed": "composed"}},
+    "ant": {"pretrain": ("ant-any",), "tasks": ("ant-hallway", "ant-umaze"),
+            "inits": {"maxent": "sql", "ddpg": "ddpg"}},  # bench/ant_maze's stages
 }
 THRESHOLD = 0.8
 RESAMPLES = 10_000

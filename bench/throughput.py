@@ -9,7 +9,9 @@ the number). Measured in the same process, interleaved, on the same machine:
   ``model.train(gradient_steps=1, batch_size=128)`` in a loop (SB3 SAC, 2x128 actor
   and twin critics, automatic entropy) -- the per-step work of each algorithm;
 - ``loop_steps_per_s``: the full training loop with one gradient step per env step
-  (csql's ``training.loop.train`` vs SB3's ``model.learn``) on the stand-in env.
+  (csql's ``training.loop.train`` vs SB3's ``model.learn``) on the stand-in env;
+- at the defaults a user gets: SQL with ``csql train --task mw/reach-v3``'s learner settings (Polyak target every
+  update, reward centering) against SB3 SAC with none given (2x256 networks, batch 256).
 
     python bench/throughput.py --updates 1500 --threads 2
 """
@@ -64,7 +66,7 @@ def naive_pair_forward(self, state, other):
 
 
 def sql_learner(variant: str = "default"):
-    """variant: default | naive (per-particle concatenation) | unfused (for-loop Adam) | compiled."""
+    """variant: default | naive (per-particle concatenation) | unfused (for-loop Adam)."""
     from composable_sql.learners.sql import SoftQLearner, SQLConfig
     from composable_sql.models.networks import PairMLP
 
@@ -77,10 +79,17 @@ def sql_learner(variant: str = "default"):
     if variant == "unfused":
         learner.q_opt = torch.optim.Adam(learner.policy.q.parameters(), lr=cfg.qf_lr, fused=False)
         learner.s_opt = torch.optim.Adam(learner.policy.sampler.parameters(), lr=cfg.sampler_lr, fused=False)
-    if variant == "compiled":
-        for net in nets:
-            net.forward = torch.compile(net.forward, dynamic=False)
     return learner, cfg
+
+
+def mw_default_learner():
+    """SoftQLearner with the learner settings ``csql train --task mw/reach-v3`` uses (``build_configs``)."""
+    from composable_sql.learners.sql import SoftQLearner
+    from composable_sql.tasks import get_task
+    from composable_sql.training.algos import build_configs, get_algo
+
+    cfg, _ = build_configs(get_task("mw/reach-v3"), get_algo("sql"))
+    return SoftQLearner(OBS, ACT, cfg, "cpu", 0), cfg
 
 
 def filled_replay(n: int = 5000):
@@ -104,25 +113,28 @@ def time_sql_updates(learner, cfg, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
-def sb3_model():
+def sb3_model(defaults: bool = False):
+    """SB3 SAC on the stand-in: at the reference shapes (2x128, batch 128), or ``defaults`` (SB3's own: 2x256,
+    batch 256); learning_starts 1000 so that ``learn(1000)`` only fills the buffer."""
     from stable_baselines3 import SAC
 
     from composable_sql.sweep.peers import without_log_folder
 
+    shapes = {} if defaults else {"policy_kwargs": {"net_arch": [128, 128]}, "batch_size": 128}
     return without_log_folder(SAC(
-        "MlpPolicy", StandIn(), policy_kwargs={"net_arch": [128, 128]}, batch_size=128,
-        learning_starts=1000, train_freq=1, gradient_steps=1, buffer_size=100_000, device="cpu", seed=0, verbose=0,
+        "MlpPolicy", StandIn(), **shapes, learning_starts=1000, train_freq=1, gradient_steps=1, buffer_size=100_000,
+        device="cpu", seed=0, verbose=0,
     ))
 
 
-def time_sb3_updates(n: int) -> float:
-    model = sb3_model()
+def time_sb3_updates(n: int, defaults: bool = False) -> float:
+    model = sb3_model(defaults)
     model.learn(total_timesteps=1000)  # fills the buffer; learning_starts=1000 means no update yet
     for _ in range(30):
-        model.train(gradient_steps=1, batch_size=128)
+        model.train(gradient_steps=1, batch_size=model.batch_size)
     t = time.perf_counter()
     for _ in range(n):
-        model.train(gradient_steps=1, batch_size=128)
+        model.train(gradient_steps=1, batch_size=model.batch_size)
     return n / (time.perf_counter() - t)
 
 
@@ -156,7 +168,6 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=1500)
     ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; the median is reported")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile'd networks")
     ap.add_argument("--name", default="throughput", help="results file stem (bench/results/<name>.json/.png)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -168,21 +179,17 @@ def main() -> None:
         have_sb3 = False
         print("stable-baselines3 not installed: pip install -e '.[bench]' to compare")
 
-    variants = ["default", "naive", "unfused"] + (["compiled"] if args.compile else [])
-    learners = {}
-    for v in variants:
-        t = time.perf_counter()
-        learners[v] = sql_learner(v)
-        if v == "compiled":
-            time_sql_updates(*learners[v], 10)
-            print(f"torch.compile warm-up {time.perf_counter() - t:.1f}s")
-    runs: dict[str, list[float]] = {f"sql_{v}": [] for v in variants}
-    runs.update({"sb3_sac": [], "sql_loop": [], "sb3_sac_loop": []})
+    variants = ["default", "naive", "unfused"]
+    learners = {v: sql_learner(v) for v in variants}
+    learners["mw_defaults"] = mw_default_learner()
+    runs: dict[str, list[float]] = {f"sql_{v}": [] for v in learners}
+    runs.update({"sb3_sac": [], "sb3_sac_defaults": [], "sql_loop": [], "sb3_sac_loop": []})
     for rep in range(args.repeats):
-        for v in variants:
+        for v in learners:
             runs[f"sql_{v}"].append(time_sql_updates(*learners[v], args.updates))
         if have_sb3:
             runs["sb3_sac"].append(time_sb3_updates(args.updates))
+            runs["sb3_sac_defaults"].append(time_sb3_updates(args.updates, defaults=True))
         runs["sql_loop"].append(time_sql_loop(args.updates // 2))
         if have_sb3:
             runs["sb3_sac_loop"].append(time_sb3_loop(args.updates // 2))
@@ -204,11 +211,14 @@ def main() -> None:
         "sql_loop_steps_per_s": round(best["sql_loop"], 1),
         "sb3_sac_loop_steps_per_s": round(best["sb3_sac_loop"], 1) if have_sb3 else None,
         "loop_ratio": round(best["sql_loop"] / best["sb3_sac_loop"], 3) if have_sb3 else None,
+        "defaults": {"sql": "csql train --task mw/reach-v3's learner settings", "sb3": "SAC('MlpPolicy', env): 2x256, "
+                     "batch 256", "sql_updates_per_s": round(best["sql_mw_defaults"], 1),
+                     "sb3_sac_updates_per_s": round(best["sb3_sac_defaults"], 1) if have_sb3 else None,
+                     "ratio": round(best["sql_mw_defaults"] / best["sb3_sac_defaults"], 3) if have_sb3 else None},
         "ablations_updates_per_s": {
             "default (state once per state, fused Adam)": round(sql, 1),
             "naive per-particle concatenation": round(best["sql_naive"], 1),
             "for-loop Adam instead of fused": round(best["sql_unfused"], 1),
-            **({"torch.compile of the networks": round(best["sql_compiled"], 1)} if "sql_compiled" in best else {}),
         },
         "statistic": "median over interleaved repeats",
         "best_of_repeats": {k: round(v, 1) for k, v in peak.items()},
@@ -233,6 +243,11 @@ def plot(p: dict, path: Path) -> None:
         if p.get(key):
             names.append(label)
             vals.append(p[key])
+    for label, key in (("SQL at mw/reach-v3's defaults", "sql_updates_per_s"),
+                       ("SB3 SAC at its defaults (2x256, batch 256)", "sb3_sac_updates_per_s")):
+        if p["defaults"].get(key):
+            names.append(label)
+            vals.append(p["defaults"][key])
     fig, ax = plt.subplots(figsize=(9, 3.8))
     ax.barh(names, vals, color=["tab:blue" if "SQL" in n else "tab:orange" for n in names])
     ax.set_xlabel("updates/s (loop: env steps/s at 1 update per step)")

@@ -158,3 +158,30 @@ def test_finetune_bench_refuses_a_bad_set_before_any_run(monkeypatch, tmp_path):
         with pytest.raises(SystemExit, match=why):
             ft.main()  # before the pretraining sweep: nothing is written
         assert not (tmp_path / "w").exists()
+
+
+def test_ant_maze_first_success_censoring_and_the_claims_verdict():
+    import bench.ant_maze as am
+
+    def run(init, seed, hit, steps=6000):
+        curve = [{"step": s, "success_rate": 0.4 if hit is not None and s >= hit else 0.0,
+                  "final_goal_distance": 1.0 if hit is not None and s >= hit else 5.0} for s in range(1000, 7000, 1000)]
+        return {"task": "ant-hallway", "setting": init, "grid": {"init": init}, "seed": seed, "steps": steps,
+                "curve": curve}
+
+    assert am.first_success_step(run("x", 0, 3000)["curve"]) == 3000
+    assert am.first_success_step(run("x", 0, None)["curve"]) is None
+    names = {"sql@1": "maxent", "ddpg@1": "ddpg", "scratch": "scratch"}
+    runs = [run("sql@1", s, 1000) for s in range(3)] + [run("ddpg@1", s, 4000) for s in range(3)] + \
+        [run("scratch", 0, None), run("scratch", 1, 5000), run("scratch", 2, 3000)]
+    m = am.measures(runs, names)["ant-hallway"]
+    assert m["scratch"]["first_success_step"] == [None, 5000, 3000] and m["scratch"]["reached"] == 2
+    assert m["scratch"]["first_success_censored"]["mean"] == pytest.approx((6000 + 5000 + 3000) / 3)
+    assert m["maxent"]["final_goal_distance"]["mean"] == 1.0
+    assert m["scratch"]["final_goal_distance"]["mean"] == pytest.approx((5 + 1 + 1) / 3)
+    assert m["maxent_minus"]["ddpg"]["mean"] == -3000
+    assert m["claim"] == "met"  # every paired difference below zero on every seed
+    runs[0] = run("sql@1", 0, None)  # one SQL seed without a success: ahead on the means, not on every seed
+    assert am.measures(runs, names)["ant-hallway"]["claim"] == "ahead, not separated"
+    runs = [run("sql@1", s, 5000) for s in range(3)] + runs[3:]
+    assert am.measures(runs, names)["ant-hallway"]["claim"] == "not met"
