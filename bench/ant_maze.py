@@ -76,10 +76,10 @@ def time_env_step(task: str, steps: int) -> float:
 
 def time_update(task: str, batch: int, threads: int, updates: int) -> float:
     """Milliseconds per soft Q-learning update at ``task``'s shapes and alpha, batch ``batch``, ``threads`` torch
-    threads (a replay of 5000 random transitions)."""
+    threads (bench/throughput's timing on a random replay)."""
     import torch
 
-    from composable_sql.learners.replay import ReplayBuffer
+    from bench.throughput import time_sql_updates
     from composable_sql.learners.sql import SoftQLearner, SQLConfig
     from composable_sql.tasks import get_task, make_env
 
@@ -88,19 +88,7 @@ def time_update(task: str, batch: int, threads: int, updates: int) -> float:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
     cfg = SQLConfig(alpha=get_task(task).default_alpha, batch_size=batch)
-    learner = SoftQLearner(obs_dim, act_dim, cfg, "cpu", 0)
-    rng = np.random.default_rng(0)
-    buf = ReplayBuffer(obs_dim, act_dim, 10_000)
-    for _ in range(5000):
-        buf.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, act_dim), rng.normal(), rng.normal(size=obs_dim),
-                False, False)
-    dev = torch.device("cpu")
-    for _ in range(20):
-        learner.update(buf.sample(batch, rng, dev))
-    t0 = time.perf_counter()
-    for _ in range(updates):
-        learner.update(buf.sample(batch, rng, dev))
-    return 1000 * (time.perf_counter() - t0) / updates
+    return 1000 / time_sql_updates(SoftQLearner(obs_dim, act_dim, cfg, "cpu", 0), cfg, updates)
 
 
 def cost(args: argparse.Namespace) -> None:
@@ -230,13 +218,15 @@ def plot_paths(paths: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Rectangle
 
-    from composable_sql.tasks.locomotion import CELL, GOAL_RADIUS, HALLWAY, UMAZE, maze_layout
+    from composable_sql.tasks import make_env
+    from composable_sql.tasks.locomotion import CELL, GOAL_RADIUS
 
-    layouts = {"ant-hallway": HALLWAY, "ant-umaze": UMAZE}
     tasks = list(paths)
     fig, axes = plt.subplots(len(tasks), len(INITS), figsize=(4.2 * len(INITS), 4 * len(tasks)), squeeze=False)
     for i, task in enumerate(tasks):
-        walls, start, goal = maze_layout(layouts[task])
+        env = make_env(task)
+        walls, goal, start = env.unwrapped.walls, env.unwrapped.goal, (0.0, 0.0)  # the start cell is the origin
+        env.close()
         for j, init in enumerate(INITS):
             ax = axes[i, j]
             for x, y in walls:

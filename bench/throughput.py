@@ -92,18 +92,22 @@ def mw_default_learner():
     return SoftQLearner(OBS, ACT, cfg, "cpu", 0), cfg
 
 
-def filled_replay(n: int = 5000):
+def filled_replay(n: int = 5000, obs_dim: int = OBS, act_dim: int = ACT):
+    """A replay of ``n`` random transitions of these shapes, and the generator that samples it."""
     from composable_sql.learners.replay import ReplayBuffer
 
     rng = np.random.default_rng(0)
-    buf = ReplayBuffer(OBS, ACT, 100_000)
+    buf = ReplayBuffer(obs_dim, act_dim, 100_000)
     for _ in range(n):
-        buf.add(rng.uniform(-1, 1, OBS), rng.uniform(-1, 1, ACT), rng.normal(), rng.uniform(-1, 1, OBS), False, False)
+        buf.add(rng.uniform(-1, 1, obs_dim), rng.uniform(-1, 1, act_dim), rng.normal(), rng.uniform(-1, 1, obs_dim),
+                False, False)
     return buf, rng
 
 
 def time_sql_updates(learner, cfg, n: int) -> float:
-    buf, rng = filled_replay()
+    """Updates per second of ``learner`` on 1-step batches of ``cfg.batch_size`` from a random replay of its shapes
+    (an n-step setting changes what the loop samples, not the update's work)."""
+    buf, rng = filled_replay(obs_dim=learner.policy.obs_dim, act_dim=learner.policy.act_dim)
     dev = torch.device("cpu")
     for _ in range(30):
         learner.update(buf.sample(cfg.batch_size, rng, dev))
