@@ -54,6 +54,8 @@ PATH_SEED_OFFSET = 104_729
 """The report's rollouts reset from run seed + this (apart from the training evaluations' seeds)."""
 PATH_EVERY = 5
 """Torso positions kept every this many steps of a report rollout."""
+COST_REPEATS = 5
+"""``--cost``: interleaved repeats of every timing (this machine's run-to-run spread is about +-15%)."""
 
 
 # --------------------------------------------------------------------------- the cost of a step
@@ -92,18 +94,29 @@ def time_update(task: str, batch: int, threads: int, updates: int) -> float:
 
 
 def cost(args: argparse.Namespace) -> None:
-    """``--cost``: env step and update times; bench/results/NAME_cost.json."""
-    env_ms = {t: round(time_env_step(t, 3000), 3) for t in ("ant-any", *TASKS)}
-    rows = []
-    for threads in (1, 2):
-        for batch in (64, 128, 256):
-            ms = time_update("ant-hallway", batch, threads, 300)
-            rows.append({"threads": threads, "batch": batch, "update_ms": round(ms, 2)})
-            print(f"update: {threads} thread(s), batch {batch}: {ms:.2f} ms")
-    for t, ms in env_ms.items():
-        print(f"env step {t}: {ms:.3f} ms")
+    """``--cost``: env step and update times, each the median over ``COST_REPEATS`` interleaved repeats (the range in
+    the JSON); bench/results/NAME_cost.json."""
+    combos = [(threads, batch) for threads in (1, 2) for batch in (64, 128, 256)]
+    env_runs: dict[str, list[float]] = {t: [] for t in ("ant-any", *TASKS)}
+    upd_runs: dict[tuple[int, int], list[float]] = {c: [] for c in combos}
+    for _ in range(COST_REPEATS):
+        for t in env_runs:
+            env_runs[t].append(time_env_step(t, 3000))
+        for threads, batch in combos:
+            upd_runs[threads, batch].append(time_update("ant-hallway", batch, threads, 300))
+    env_ms = {t: {"median": round(float(np.median(v)), 3), "min": round(min(v), 3), "max": round(max(v), 3)}
+              for t, v in env_runs.items()}
+    rows = [{"threads": c[0], "batch": c[1], "update_ms": round(float(np.median(v)), 2),
+             "min": round(min(v), 2), "max": round(max(v), 2)} for c, v in upd_runs.items()]
+    for r in rows:
+        print(f"update: {r['threads']} thread(s), batch {r['batch']}: {r['update_ms']:.2f} ms "
+              f"[{r['min']:.2f}, {r['max']:.2f}]")
+    for t, m in env_ms.items():
+        print(f"env step {t}: {m['median']:.3f} ms [{m['min']:.3f}, {m['max']:.3f}]")
     path = write_json(f"{args.name}_cost", {"benchmark": "ant_maze --cost", "command": command(),
-                                            "machine": machine(), "env_step_ms": env_ms, "updates": rows})
+                                            "machine": machine(), "repeats": COST_REPEATS,
+                                            "statistic": "median over interleaved repeats",
+                                            "env_step_ms": env_ms, "updates": rows})
     print(f"wrote {path}")
 
 
